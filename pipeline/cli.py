@@ -1,0 +1,267 @@
+"""`facestudio`: the command line. `--json` output is the stable interface for scripts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from rich.console import Console
+from rich.table import Table
+
+from .errors import UserError
+
+console = Console(stderr=True, highlight=False)
+out = Console(highlight=False, soft_wrap=True)
+
+STATE_STYLE = {"cached": "green", "ran": "cyan", "stale": "yellow", "missing": "dim", "failed": "red bold",
+               "check_failed": "red", "blocked": "magenta", "awaiting_approval": "yellow"}
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
+
+
+def command(name: str) -> Callable[[Callable[[argparse.Namespace], int]], Callable[[argparse.Namespace], int]]:
+    def register(fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+        COMMANDS[name] = fn
+        return fn
+    return register
+
+
+def _store(args: argparse.Namespace):
+    from .store import ArtifactStore
+
+    return ArtifactStore(Path(args.store))
+
+
+def _engine(args: argparse.Namespace, observer=None):
+    from .runner import Engine
+    from .spec import load_dataset
+
+    return Engine(load_dataset(Path(args.dataset)), _store(args), observer)
+
+
+def _print_json(value: Any) -> None:
+    sys.stdout.write(json.dumps(value, indent=1, sort_keys=True, default=str) + "\n")
+
+
+@command("run")
+def cmd_run(args: argparse.Namespace) -> int:
+    from .executors import make_executor
+    from .progress import RichObserver
+    from .runner import run_summary
+
+    workers = args.workers or max(1, (os.cpu_count() or 1))
+    observer = RichObserver(console, quiet=args.json)
+    engine = _engine(args, observer)
+    executor = None
+    try:
+        try:
+            executor = make_executor(args.executor, workers, args.scheduler)
+        except OSError as exc:
+            raise UserError(f"cannot reach the Dask scheduler {args.scheduler}: {exc}") from None
+        with observer:
+            run_id, states = engine.run(until=args.until, force=args.force, executor=executor,
+                                        command=" ".join(["facestudio", *sys.argv[1:]]))
+    finally:
+        if executor is not None:
+            executor.close()
+        engine.close()
+    summary = run_summary(run_id, states)
+    if args.json:
+        _print_json(summary)
+    else:
+        for s in states:
+            if s.state not in ("cached", "ran"):
+                console.print(f"[{STATE_STYLE.get(s.state, '')}]{s.stage}: {s.state}[/] {s.message}")
+        console.print(f"run {run_id}: " + ("[green]ok[/]" if summary["ok"] else "[red]not complete[/]"))
+    return 0 if summary["ok"] else 1
+
+
+@command("status")
+def cmd_status(args: argparse.Namespace) -> int:
+    engine = _engine(args)
+    try:
+        plan = engine.plan()
+    finally:
+        engine.close()
+    if args.json:
+        _print_json({"dataset": engine.dataset.name, "stages": {s.stage: s.to_json() for s in plan}})
+        return 0
+    table = Table(title=f"{engine.dataset.name} ({args.store})")
+    for col in ("stage", "state", "key", "seconds", "note"):
+        table.add_column(col)
+    for s in plan:
+        table.add_row(s.stage, f"[{STATE_STYLE.get(s.state, '')}]{s.state}[/]", s.key or "-",
+                      f"{s.seconds:.2f}" if s.state == "cached" else "", s.message)
+    out.print(table)
+    return 0
+
+
+def _current_manifest(args: argparse.Namespace) -> dict[str, Any]:
+    engine = _engine(args)
+    try:
+        key = engine.current_key(args.stage)
+        if key is None:
+            raise UserError(f"stage {args.stage!r} has no current artifact in {args.store}: run `facestudio run` first")
+        manifest = engine.store.manifest(args.stage, key)
+        assert manifest is not None
+        return manifest
+    finally:
+        engine.close()
+
+
+@command("show")
+def cmd_show(args: argparse.Namespace) -> int:
+    manifest = _current_manifest(args)
+    if args.json:
+        _print_json(manifest)
+        return 0
+    out.print(f"[bold]{manifest['stage']}[/] key {manifest['key']} digest {manifest['digest'][:16]}")
+    out.print(f"created {time.strftime('%Y-%m-%d %H:%M:%S', time.localtime(manifest['created']))} on {manifest['host']}, "
+              f"{manifest['timings']['seconds']:.2f} s, code {manifest['code_version']}")
+    for title, mapping in (("params", manifest["params"]), ("metrics", manifest["metrics"])):
+        table = Table(title=title)
+        table.add_column("name")
+        table.add_column("value")
+        for k, v in sorted(mapping.items()):
+            table.add_row(k, f"{v:.6g}" if isinstance(v, float) else json.dumps(v))
+        out.print(table)
+    for c in manifest["checks"]:
+        out.print(("[green]pass[/] " if c["passed"] else f"[red]{c['severity']}[/] ") + c["message"])
+    out.print(f"{len(manifest['files'])} files; inputs: " +
+              (", ".join(f"{k} {v['key']}" for k, v in manifest["inputs"].items()) or "none"))
+    return 0
+
+
+@command("lineage")
+def cmd_lineage(args: argparse.Namespace) -> int:
+    from .lineage import lineage_tree
+
+    engine = _engine(args)
+    try:
+        key = engine.current_key(args.stage)
+        if key is None:
+            raise UserError(f"stage {args.stage!r} has no current artifact in {args.store}: run `facestudio run` first")
+        tree = lineage_tree(engine.catalog, engine.store, args.stage, key)
+    finally:
+        engine.close()
+    if args.json:
+        _print_json(tree)
+        return 0
+
+    def show(node: dict[str, Any], depth: int) -> None:
+        sources = ", ".join(f"{n}: {s['files']} files {s['digest'][:12]}" for n, s in node["sources"].items())
+        out.print("  " * depth + f"[bold]{node['stage']}[/] {node['key']}  {node['created']}"
+                  + (f"  sources {sources}" if sources else ""))
+        for child in node["inputs"]:
+            show(child, depth + 1)
+
+    show(tree, 0)
+    return 0
+
+
+@command("verify")
+def cmd_verify(args: argparse.Namespace) -> int:
+    from .maintenance import verify
+
+    checked, problems = verify(_store(args))
+    for p in problems:
+        console.print(f"[red]{p}[/]")
+    console.print(f"verified {checked} files: " + (f"[red]{len(problems)} problems[/]" if problems else "[green]all intact[/]"))
+    return 1 if problems else 0
+
+
+@command("gc")
+def cmd_gc(args: argparse.Namespace) -> int:
+    from .maintenance import gc
+
+    removed = gc(_store(args), args.keep_last)
+    for path in removed:
+        console.print(f"removed {path}")
+    console.print(f"gc: removed {len(removed)} entries, kept what the last {args.keep_last} runs used")
+    return 0
+
+
+@command("unlock")
+def cmd_unlock(args: argparse.Namespace) -> int:
+    from .lock import unlock
+
+    console.print(unlock(Path(args.store).resolve(), force=args.force))
+    return 0
+
+
+@command("bench")
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_benchmarks
+
+    report = run_benchmarks(only=args.only, dag_path=Path(args.dag) if args.dag else None, console=console)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1, sort_keys=True))
+        console.print(f"wrote {args.json}")
+    table = Table(title="facestudio bench")
+    for col in ("benchmark", "value", "unit", "target"):
+        table.add_column(col)
+    for r in report["results"]:
+        table.add_row(r["name"], f"{r['value']:.4g}", r["unit"], r.get("target", ""))
+    out.print(table)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="facestudio", description="multi-view capture to animatable neural face")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def with_store(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+        p.add_argument("--store", default=".facestudio", help="artifact store (default: .facestudio)")
+        return p
+
+    def with_dataset(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+        p.add_argument("--dataset", required=True, help="dataset spec YAML, e.g. datasets/demo.yaml")
+        return with_store(p)
+
+    p = with_dataset(sub.add_parser("run", help="run the pipeline (cached stages are reused)"))
+    p.add_argument("--until", help="stop after this stage")
+    p.add_argument("--force", nargs="+", default=[], metavar="STAGE", help="recompute these stages")
+    p.add_argument("--executor", choices=("local", "dask"), default="local")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (default: all cores)")
+    p.add_argument("--scheduler", help="address of a running Dask scheduler (with --executor dask)")
+    p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+
+    p = with_dataset(sub.add_parser("status", help="per stage: cached, stale, missing or failed"))
+    p.add_argument("--json", action="store_true")
+    for name, text in (("show", "the current artifact's manifest and metrics"),
+                       ("lineage", "what the current artifact was made from, all the way up")):
+        p = with_dataset(sub.add_parser(name, help=text))
+        p.add_argument("stage")
+        p.add_argument("--json", action="store_true")
+
+    with_store(sub.add_parser("verify", help="re-hash artifacts and report corruption"))
+    p = with_store(sub.add_parser("gc", help="remove versions no recent run used"))
+    p.add_argument("--keep-last", type=int, required=True, metavar="N")
+    p = with_store(sub.add_parser("unlock", help="clear a dead owner's lock"))
+    p.add_argument("--force", action="store_true", help="also clear a lock taken on another host")
+
+    p = sub.add_parser("bench", help="run the benchmark suite")
+    p.add_argument("--json", metavar="FILE", help="write the figures and machine description here")
+    p.add_argument("--only", nargs="+", metavar="PREFIX", help="benchmarks whose names start with these")
+    p.add_argument("--dag", help="dag.yaml whose `benchmarks:` modules register benchmarks (default: the project's)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except UserError as exc:
+        console.print(f"[red bold]error:[/] {exc}")
+        return exc.exit_code
+    except KeyboardInterrupt:
+        console.print("[red]interrupted[/]")
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

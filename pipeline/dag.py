@@ -1,0 +1,240 @@
+"""dag.yaml: the stage graph, parsed into typed objects and validated with errors naming the line."""
+
+from __future__ import annotations
+
+import ast
+import importlib.util
+import re
+import sys
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .checks import CheckSpec
+from .errors import SpecError
+from .yamlfile import YamlDocument, load_yaml, validation_error
+
+STAGE_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
+RESERVED_NAMES = {"tmp", "failed", "catalog", "lock"}
+FUNCTION_REF = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+
+
+class FanOut(BaseModel):
+    """Per-item work: the engine splits `items(ctx)` into chunks and caches each chunk on its own."""
+
+    model_config = ConfigDict(extra="forbid")
+    item: str = Field(description="what one item is, e.g. frame")
+    chunk_size: int = Field(ge=1)
+    over: list[str] | None = Field(default=None, description="inputs whose items are listed; default: the first input")
+    items: str = Field(default="items", description="function in the stage module listing the items")
+    chunk: str = Field(default="run_chunk", description="function in the stage module computing one chunk")
+
+
+class SourceUse(BaseModel):
+    """Which files of a named dataset source a stage reads; their content enters its key."""
+
+    model_config = ConfigDict(extra="forbid")
+    include: list[str] = ["**"]
+    exclude: list[str] = []
+    optional: bool = False
+
+
+class StageSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    run: str
+    description: str = ""
+    inputs: list[str] = []
+    sources: dict[str, SourceUse] = {}
+    params: dict[str, Any] = {}
+    fan_out: FanOut | None = None
+    checks: list[CheckSpec] = []
+    version: str | None = None
+    code: list[str] = Field(default=[], description="further modules whose source enters the code digest")
+
+    @field_validator("run")
+    @classmethod
+    def _ref(cls, value: str) -> str:
+        if not FUNCTION_REF.match(value):
+            raise ValueError(f"run {value!r} must be 'package.module:function'")
+        return value
+
+    @field_validator("sources", mode="before")
+    @classmethod
+    def _source_list(cls, value: Any) -> Any:
+        if isinstance(value, list):
+            return {name: {} for name in value}
+        return value
+
+
+class DagFile(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    pythonpath: list[str] = Field(default=[], description="folders, relative to dag.yaml, holding stage modules")
+    sources: dict[str, str] = Field(default={}, description="default source paths relative to dag.yaml")
+    benchmarks: list[str] = Field(default=[], description="modules registering `facestudio bench` benchmarks")
+    stages: dict[str, StageSpec]
+
+
+@dataclass
+class Stage:
+    name: str
+    spec: StageSpec
+
+    @property
+    def module(self) -> str:
+        return self.spec.run.split(":")[0]
+
+    @property
+    def function(self) -> str:
+        return self.spec.run.split(":")[1]
+
+    @property
+    def over(self) -> list[str]:
+        fan = self.spec.fan_out
+        if fan is None:
+            return []
+        return fan.over if fan.over is not None else self.spec.inputs[:1]
+
+
+@dataclass
+class Dag:
+    path: Path
+    file: DagFile
+    stages: dict[str, Stage]
+    order: list[str]
+
+    @property
+    def root(self) -> Path:
+        return self.path.parent
+
+    @cached_property
+    def pythonpath(self) -> list[str]:
+        return [str((self.root / p).resolve()) for p in self.file.pythonpath]
+
+    def dependents(self, name: str) -> set[str]:
+        """All stages downstream of name."""
+        out: set[str] = set()
+        frontier = [name]
+        while frontier:
+            current = frontier.pop()
+            for other in self.stages.values():
+                if current in other.spec.inputs and other.name not in out:
+                    out.add(other.name)
+                    frontier.append(other.name)
+        return out
+
+    def ancestors(self, name: str) -> set[str]:
+        out: set[str] = set()
+        frontier = [name]
+        while frontier:
+            for inp in self.stages[frontier.pop()].spec.inputs:
+                if inp not in out:
+                    out.add(inp)
+                    frontier.append(inp)
+        return out
+
+
+def ensure_pythonpath(paths: list[str]) -> None:
+    for p in reversed(paths):
+        if p not in sys.path:
+            sys.path.insert(0, p)
+
+
+def module_files(module: str) -> list[Path]:
+    """The source files of a module: the file itself, or every .py file of a package."""
+    spec = importlib.util.find_spec(module)
+    if spec is None or spec.origin is None:
+        raise ModuleNotFoundError(module)
+    origin = Path(spec.origin)
+    if spec.submodule_search_locations:
+        return sorted(origin.parent.rglob("*.py"))
+    return [origin]
+
+
+def _top_level_functions(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    names = {n.name for n in tree.body if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    names |= {t.id for n in tree.body if isinstance(n, ast.Assign) for t in n.targets if isinstance(t, ast.Name)}
+    names |= {a.asname or a.name for n in tree.body if isinstance(n, ast.ImportFrom) for a in n.names}
+    return names
+
+
+def _check_function(doc: YamlDocument, loc: tuple, module: str, function: str) -> None:
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ModuleNotFoundError, ValueError):
+        spec = None
+    if spec is None or spec.origin is None:
+        raise doc.error(loc, f"module {module!r} not found (pythonpath: {sys.path[:3]}...)")
+    if function not in _top_level_functions(Path(spec.origin)):
+        raise doc.error(loc, f"module {module!r} ({spec.origin}) has no function {function!r}")
+
+
+def _topological_order(doc: YamlDocument, stages: dict[str, Stage]) -> list[str]:
+    indegree = {name: len(set(s.spec.inputs)) for name, s in stages.items()}
+    order: list[str] = []
+    ready = [name for name in stages if indegree[name] == 0]
+    while ready:
+        name = ready.pop(0)
+        order.append(name)
+        for other in stages.values():
+            if name in other.spec.inputs:
+                indegree[other.name] -= 1
+                if indegree[other.name] == 0:
+                    ready.append(other.name)
+    if len(order) < len(stages):
+        left = [n for n in stages if n not in order]
+        cycle = _find_cycle(stages, left)
+        raise doc.error(("stages", cycle[0], "inputs"), f"cycle in the stage graph: {' -> '.join(cycle)}")
+    return order
+
+
+def _find_cycle(stages: dict[str, Stage], left: list[str]) -> list[str]:
+    path: list[str] = [left[0]]
+    while True:
+        nxt = next(i for i in stages[path[-1]].spec.inputs if i in left)
+        if nxt in path:
+            return path[path.index(nxt):] + [nxt]
+        path.append(nxt)
+
+
+def load_dag(path: Path) -> Dag:
+    """Parse and validate dag.yaml; every problem is a SpecError naming the line."""
+    path = path.resolve()
+    doc = load_yaml(path)
+    if not isinstance(doc.data, dict):
+        raise doc.error((), "dag.yaml must be a mapping with a 'stages' key")
+    try:
+        dag_file = DagFile.model_validate(doc.data)
+    except ValidationError as exc:
+        raise validation_error(doc, exc) from None
+    stages = {name: Stage(name, spec) for name, spec in dag_file.stages.items()}
+    for name, stage in stages.items():
+        loc = ("stages", name)
+        if not STAGE_NAME.match(name) or name in RESERVED_NAMES:
+            raise doc.error(loc, f"stage name {name!r} must match [a-z][a-z0-9_]* and not be one of {sorted(RESERVED_NAMES)}")
+        for i, inp in enumerate(stage.spec.inputs):
+            if inp not in stages:
+                raise doc.error(loc + ("inputs", i), f"stage {name!r}: unknown input {inp!r} (stages: {', '.join(stages)})")
+        fan = stage.spec.fan_out
+        if fan is not None:
+            if not stage.spec.inputs:
+                raise doc.error(loc + ("fan_out",), f"stage {name!r}: fan_out needs at least one input to list items from")
+            for inp in stage.over:
+                if inp not in stage.spec.inputs:
+                    raise doc.error(loc + ("fan_out", "over"), f"stage {name!r}: fan_out.over names {inp!r}, which is not an input")
+    dag = Dag(path=path, file=dag_file, stages=stages, order=[])
+    ensure_pythonpath(dag.pythonpath)
+    for name, stage in stages.items():
+        loc = ("stages", name)
+        _check_function(doc, loc + ("run",), stage.module, stage.function)
+        if stage.spec.fan_out is not None:
+            _check_function(doc, loc + ("fan_out",), stage.module, stage.spec.fan_out.items)
+            _check_function(doc, loc + ("fan_out",), stage.module, stage.spec.fan_out.chunk)
+        for i, extra in enumerate(stage.spec.code):
+            if importlib.util.find_spec(extra) is None:
+                raise doc.error(loc + ("code", i), f"stage {name!r}: code module {extra!r} not found")
+    dag.order = _topological_order(doc, stages)
+    return dag

@@ -1,0 +1,97 @@
+"""The engine's benchmarks on a 10-stage toy DAG with one 1,000-chunk fan-out stage."""
+
+from __future__ import annotations
+
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+from .bench import Result, benchmark
+from .executors import make_executor
+from .runner import Engine
+from .spec import load_dataset
+from .store import ArtifactStore
+
+CHUNKS = 1000
+CHAIN = 8
+
+
+def write_toy_project(root: Path, chunks: int = CHUNKS) -> Path:
+    """A dataset spec + dag.yaml of 10 stages: generate -> fan (chunks) -> 8 passthroughs."""
+    numbers = root / "numbers"
+    numbers.mkdir(parents=True)
+    for i in range(chunks):
+        (numbers / f"{i:05d}.txt").write_text(f"{i}\n")
+    stages: dict = {
+        "generate": {"run": "pipeline.bench_toy:generate", "sources": ["numbers"]},
+        "fan": {"run": "pipeline.bench_toy:merge", "inputs": ["generate"], "fan_out": {"item": "number", "chunk_size": 1}},
+    }
+    previous = "fan"
+    for i in range(CHAIN):
+        stages[f"step{i}"] = {"run": "pipeline.bench_toy:passthrough", "inputs": [previous]}
+        previous = f"step{i}"
+    (root / "dag.yaml").write_text(yaml.safe_dump({"stages": stages}, sort_keys=False))
+    spec = root / "toy.yaml"
+    spec.write_text(yaml.safe_dump({"name": "bench-toy", "dag": "dag.yaml", "sources": {"numbers": "numbers"}}))
+    return spec
+
+
+def _run(spec: Path, store: Path, workers: int) -> dict:
+    engine = Engine(load_dataset(spec), ArtifactStore(store))
+    executor = make_executor("local", workers, None)
+    try:
+        t0 = time.perf_counter()
+        _, states = engine.run(executor=executor)
+        wall = time.perf_counter() - t0
+    finally:
+        executor.close()
+        engine.close()
+    return {"wall": wall, "states": {s.stage: s for s in states}}
+
+
+def _chunk_seconds(store: Path) -> float:
+    import json
+
+    return sum(json.loads(p.read_text())["seconds"] for p in store.glob("fan/.chunks/*/chunk.json"))
+
+
+@benchmark("engine")
+def engine_benchmarks() -> list[Result]:
+    results: list[Result] = []
+    with tempfile.TemporaryDirectory(prefix="fs-bench-") as tmp:
+        root = Path(tmp)
+        spec = write_toy_project(root / "project")
+        for workers in (1, 2):
+            store = root / f"store-{workers}"
+            first = _run(spec, store, workers)
+            fan = first["states"]["fan"]
+            assert fan.chunks_computed == CHUNKS
+            compute = _chunk_seconds(store)
+            overhead = (fan.seconds - compute / workers) / CHUNKS * 1000
+            results.append({"name": f"engine.chunk_overhead_ms.workers{workers}", "value": overhead, "unit": "ms/chunk",
+                            "target": "< 5", "details": {"stage_seconds": fan.seconds, "chunk_compute_seconds": compute,
+                                                         "chunks": CHUNKS}})
+        store = root / "store-2"
+        noops = [_run(spec, store, 2)["wall"] for _ in range(5)]
+        results.append({"name": "engine.noop_rerun_s", "value": statistics.median(noops), "unit": "s", "target": "< 1",
+                        "details": {"stages": 2 + CHAIN, "chunks": CHUNKS, "runs": noops, "in_process": True}})
+        cli = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "pipeline.cli", "run", "--dataset", str(spec), "--store", str(store),
+                            "--json"], check=True, capture_output=True)
+            cli.append(time.perf_counter() - t0)
+        results.append({"name": "engine.noop_rerun_cli_s", "value": statistics.median(cli), "unit": "s",
+                        "details": {"runs": cli, "note": "whole `facestudio run` process, interpreter start included"}})
+        (root / "project" / "numbers" / "00007.txt").write_text("7000\n")
+        touched = _run(spec, store, 2)
+        fan = touched["states"]["fan"]
+        results.append({"name": "engine.touch_one_source_rerun_s", "value": touched["wall"], "unit": "s",
+                        "details": {"chunks_computed": fan.chunks_computed, "chunks_reused": fan.chunks_reused,
+                                    "reran": sorted(s for s, st in touched["states"].items() if st.state == "ran")}})
+    return results

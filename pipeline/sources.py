@@ -1,0 +1,98 @@
+"""Source files of a dataset: glob selection and content digests with a stat cache (as DVC does)."""
+
+from __future__ import annotations
+
+import os
+import re
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Protocol
+
+from .hashing import file_sha256, tree_digest
+
+
+class DigestCache(Protocol):
+    def lookup(self, path: str, size: int, mtime_ns: int) -> str | None: ...
+    def remember(self, path: str, size: int, mtime_ns: int, digest: str) -> None: ...
+
+
+@lru_cache(maxsize=256)
+def glob_regex(pattern: str) -> re.Pattern[str]:
+    """A glob over relative POSIX paths: `*` and `?` stay within a folder, `**` crosses folders."""
+    out, i = [], 0
+    while i < len(pattern):
+        if pattern.startswith("**/", i):
+            out.append("(?:.*/)?")
+            i += 3
+        elif pattern.startswith("**", i):
+            out.append(".*")
+            i += 2
+        elif pattern[i] == "*":
+            out.append("[^/]*")
+            i += 1
+        elif pattern[i] == "?":
+            out.append("[^/]")
+            i += 1
+        else:
+            out.append(re.escape(pattern[i]))
+            i += 1
+    return re.compile("".join(out) + r"\Z")
+
+
+def _walk(root: Path) -> list[tuple[str, os.stat_result]]:
+    """Every regular file under root (hidden names skipped) as (relative POSIX path, stat)."""
+    if root.is_file():
+        return [(root.name, root.stat())]
+    found: list[tuple[str, os.stat_result]] = []
+    stack = [("", root)]
+    while stack:
+        prefix, folder = stack.pop()
+        with os.scandir(folder) as entries:
+            for entry in entries:
+                if entry.name.startswith("."):
+                    continue
+                rel = prefix + entry.name
+                if entry.is_dir():
+                    stack.append((rel + "/", Path(entry.path)))
+                elif entry.is_file():
+                    found.append((rel, entry.stat()))
+    return sorted(found)
+
+
+@dataclass
+class SourceSet:
+    """The selected files of one source: relative path -> sha256. `root` is None when absent."""
+
+    name: str
+    root: Path | None
+    files: dict[str, str] = field(default_factory=dict)
+
+    def path(self, rel: str) -> Path:
+        if self.root is None:
+            raise FileNotFoundError(f"source {self.name!r} is not given by this dataset")
+        return self.root if self.root.is_file() else self.root / rel
+
+    @property
+    def digest(self) -> str:
+        return tree_digest(self.files)
+
+
+def select_sources(name: str, root: Path | None, include: list[str], exclude: list[str],
+                   cache: DigestCache | None) -> SourceSet:
+    if root is None or not root.exists():
+        return SourceSet(name, None, {})
+    inc = [glob_regex(p) for p in include]
+    exc = [glob_regex(p) for p in exclude]
+    files: dict[str, str] = {}
+    for rel, st in _walk(root):
+        if not any(r.match(rel) for r in inc) or any(r.match(rel) for r in exc):
+            continue
+        full = str(root if root.is_file() else root / rel)
+        digest = cache.lookup(full, st.st_size, st.st_mtime_ns) if cache else None
+        if digest is None:
+            digest = file_sha256(Path(full))
+            if cache:
+                cache.remember(full, st.st_size, st.st_mtime_ns, digest)
+        files[rel] = digest
+    return SourceSet(name, root, files)

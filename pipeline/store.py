@@ -1,0 +1,125 @@
+"""The artifact store: `<store>/<stage>/<key>/` directories, each published complete by one rename.
+
+Layout:
+    <store>/catalog.sqlite            the catalog
+    <store>/lock                      the writer's lock
+    <store>/tmp/                      work in progress (removed on success; left by a crash, swept by gc)
+    <store>/<stage>/<key>/            a finished artifact with manifest.json
+    <store>/<stage>/.chunks/<key>/    finished chunks of a fan-out stage, hard-linked into artifacts
+    <store>/failed/<stage>/<key>/     the log of a failed attempt
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+from typing import Any, Iterator
+
+from .hashing import file_sha256, tree_digest
+
+MANIFEST = "manifest.json"
+LOG = "log.txt"
+REPORT_DIR = "report"
+
+
+def is_content(rel: str) -> bool:
+    """Files that are the artifact's output proper (what downstream reads); logs, reports and the manifest are not."""
+    name = rel.rsplit("/", 1)[-1]
+    return name not in (MANIFEST, LOG) and not rel.startswith(REPORT_DIR + "/")
+
+
+def content_digest(files: dict[str, str]) -> str:
+    return tree_digest({rel: d for rel, d in files.items() if is_content(rel)})
+
+
+def hash_tree(root: Path, known: dict[str, str] | None = None) -> dict[str, str]:
+    """relative path -> sha256 of every file under root except the manifest; `known` skips rehashing."""
+    known = known or {}
+    out: dict[str, str] = {}
+    for dirpath, _, names in os.walk(root):
+        for name in names:
+            full = Path(dirpath) / name
+            rel = full.relative_to(root).as_posix()
+            if rel == MANIFEST:
+                continue
+            out[rel] = known.get(rel) or file_sha256(full)
+    return dict(sorted(out.items()))
+
+
+def link_tree(src: Path, dst: Path) -> None:
+    """Hard-link every file of src into dst (copy where links are impossible)."""
+    for dirpath, _, names in os.walk(src):
+        target = dst / Path(dirpath).relative_to(src)
+        target.mkdir(parents=True, exist_ok=True)
+        for name in names:
+            try:
+                os.link(Path(dirpath) / name, target / name)
+            except OSError:
+                shutil.copy2(Path(dirpath) / name, target / name)
+
+
+def replace_dir(tmp: Path, final: Path) -> None:
+    """Atomically publish tmp as final; an existing final (a forced rerun) is swapped out first."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.rename(tmp, final)
+        return
+    except OSError:
+        if not final.exists():
+            raise
+    old = final.with_name(f".old-{final.name}-{uuid.uuid4().hex[:8]}")
+    os.rename(final, old)
+    os.rename(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+class ArtifactStore:
+    def __init__(self, root: Path):
+        self.root = root.resolve()
+
+    @property
+    def tmp_root(self) -> Path:
+        return self.root / "tmp"
+
+    @property
+    def catalog_path(self) -> Path:
+        return self.root / "catalog.sqlite"
+
+    def artifact_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / key
+
+    def chunk_dir(self, stage: str, key: str) -> Path:
+        return self.root / stage / ".chunks" / key
+
+    def failed_dir(self, stage: str, key: str) -> Path:
+        return self.root / "failed" / stage / key
+
+    def new_tmp(self, label: str) -> Path:
+        self.tmp_root.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=f"{label}-", dir=self.tmp_root))
+
+    def manifest(self, stage: str, key: str) -> dict[str, Any] | None:
+        try:
+            return json.loads((self.artifact_dir(stage, key) / MANIFEST).read_text())
+        except (FileNotFoundError, ValueError):
+            return None
+
+    def publish(self, tmp: Path, manifest: dict[str, Any]) -> Path:
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=1, sort_keys=True))
+        final = self.artifact_dir(manifest["stage"], manifest["key"])
+        replace_dir(tmp, final)
+        return final
+
+    def iter_artifacts(self) -> Iterator[tuple[str, str, Path]]:
+        if not self.root.exists():
+            return
+        for stage_dir in sorted(self.root.iterdir()):
+            if not stage_dir.is_dir() or stage_dir.name in ("tmp", "failed"):
+                continue
+            for art in sorted(stage_dir.iterdir()):
+                if art.is_dir() and not art.name.startswith("."):
+                    yield stage_dir.name, art.name, art

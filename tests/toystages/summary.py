@@ -1,0 +1,12 @@
+"""Rounds square's sum down to a multiple of `divisor`: small upstream changes can leave it unchanged."""
+
+from toystages import note_execution, read_number
+
+
+def run(ctx):
+    note_execution("summary")
+    total = read_number(ctx.inputs["square"].file("sum.txt"))
+    rounded = total // ctx.params["divisor"] * ctx.params["divisor"]
+    (ctx.out_dir / "rounded.txt").write_text(f"{rounded}\n")
+    ctx.metrics["rounded"] = rounded
+    ctx.report.text(f"sum {total} rounded to {rounded}", title="summary")
