@@ -8,7 +8,7 @@ import socket
 import sqlite3
 import time
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -131,8 +131,10 @@ class Catalog:
         return self.db.execute(
             "SELECT * FROM run_stages WHERE stage=? AND key=? ORDER BY run_id DESC LIMIT 1", (stage, key)).fetchone()
 
-    def check_results(self, run_id: int, stage: str) -> list[sqlite3.Row]:
-        return list(self.db.execute("SELECT * FROM check_results WHERE run_id=? AND stage=?", (run_id, stage)))
+    def check_results(self, run_id: int, stage: str) -> list[dict[str, Any]]:
+        rows = self.db.execute("SELECT check_text AS 'check', severity, value, passed, message FROM check_results "
+                               "WHERE run_id=? AND stage=? ORDER BY rowid", (run_id, stage))
+        return [{**dict(r), "passed": bool(r["passed"])} for r in rows]
 
     def inputs_of(self, stage: str, key: str) -> list[sqlite3.Row]:
         return list(self.db.execute("SELECT * FROM edges WHERE stage=? AND key=? ORDER BY input_stage", (stage, key)))
@@ -159,8 +161,3 @@ class _Transaction:
 
     def __exit__(self, exc_type: Any, *_: Any) -> None:
         self.db.execute("ROLLBACK" if exc_type else "COMMIT")
-
-
-def iter_rows(rows: list[sqlite3.Row]) -> Iterator[dict[str, Any]]:
-    for r in rows:
-        yield dict(r)

@@ -15,7 +15,7 @@ from rich.table import Table
 
 from .errors import UserError
 
-console = Console(stderr=True, highlight=False)
+console = Console(stderr=True, highlight=False, soft_wrap=True)
 out = Console(highlight=False, soft_wrap=True)
 
 STATE_STYLE = {"cached": "green", "ran": "cyan", "stale": "yellow", "missing": "dim", "failed": "red bold",
@@ -163,6 +163,33 @@ def cmd_lineage(args: argparse.Namespace) -> int:
     return 0
 
 
+@command("report")
+def cmd_report(args: argparse.Namespace) -> int:
+    from .report import build_site
+
+    engine = _engine(args)
+    try:
+        index = build_site(engine, Path(args.out))
+    finally:
+        engine.close()
+    console.print(f"QA report: {index}")
+    return 0
+
+
+@command("qa")
+def cmd_qa(args: argparse.Namespace) -> int:
+    engine = _engine(args)
+    try:
+        key = engine.current_key(args.stage)
+        if key is None:
+            raise UserError(f"stage {args.stage!r} has no current artifact to {args.decision}: run `facestudio run` first")
+        engine.catalog.record_approval(args.stage, key, args.decision, args.note)
+    finally:
+        engine.close()
+    console.print(f"{args.decision}d {args.stage} {key}: {args.note}")
+    return 0
+
+
 @command("verify")
 def cmd_verify(args: argparse.Namespace) -> int:
     from .maintenance import verify
@@ -237,6 +264,13 @@ def build_parser() -> argparse.ArgumentParser:
         p = with_dataset(sub.add_parser(name, help=text))
         p.add_argument("stage")
         p.add_argument("--json", action="store_true")
+
+    p = with_dataset(sub.add_parser("report", help="write the static QA site"))
+    p.add_argument("--out", required=True, help="folder for the site; open DIR/index.html")
+    p = with_dataset(sub.add_parser("qa", help="record a QA decision on a stage's current artifact"))
+    p.add_argument("decision", choices=("approve", "reject"))
+    p.add_argument("stage")
+    p.add_argument("--note", required=True, help="what the reviewer saw")
 
     with_store(sub.add_parser("verify", help="re-hash artifacts and report corruption"))
     p = with_store(sub.add_parser("gc", help="remove versions no recent run used"))

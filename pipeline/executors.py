@@ -21,9 +21,7 @@ from typing import Any, Callable, Iterable, Protocol
 from .context import InputArtifact, Item, Progress, StageContext
 from .dag import ensure_pythonpath
 from .sources import SourceSet
-from .store import LOG, hash_tree
-
-CHUNK_META = "chunk.json"
+from .store import CHUNK_META, LOG, hash_tree
 
 
 @dataclass(frozen=True)

@@ -9,10 +9,9 @@ from pathlib import Path
 
 from .catalog import Catalog
 from .errors import UserError
-from .executors import CHUNK_META
 from .hashing import file_sha256
 from .lock import StoreLock
-from .store import MANIFEST, ArtifactStore
+from .store import CHUNK_META, MANIFEST, ArtifactStore
 
 
 @dataclass

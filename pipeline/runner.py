@@ -27,7 +27,7 @@ from .keys import chunk_key, code_version, stage_key
 from .lock import StoreLock
 from .sources import SourceSet, select_sources
 from .spec import Dataset
-from .store import LOG, ArtifactStore, content_digest, hash_tree, link_tree
+from .store import CHUNK_META, LOG, ArtifactStore, content_digest, hash_tree, link_tree
 
 log = logging.getLogger("facestudio")
 
@@ -280,7 +280,7 @@ class Engine:
         todo = []
         for chunk, ck in zip(chunks, keys):
             final = self.store.chunk_dir(stage.name, ck)
-            if forced or not (final / "chunk.json").exists():
+            if forced or not (final / CHUNK_META).exists():
                 if forced:
                     shutil.rmtree(final, ignore_errors=True)
                 todo.append(ChunkTask(

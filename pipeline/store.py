@@ -23,13 +23,14 @@ from .hashing import file_sha256, tree_digest
 
 MANIFEST = "manifest.json"
 LOG = "log.txt"
+CHUNK_META = "chunk.json"  # a chunk's items, metrics and timing: bookkeeping, not content
 REPORT_DIR = "report"
 
 
 def is_content(rel: str) -> bool:
     """Files that are the artifact's output proper (what downstream reads); logs, reports and the manifest are not."""
     name = rel.rsplit("/", 1)[-1]
-    return name not in (MANIFEST, LOG) and not rel.startswith(REPORT_DIR + "/")
+    return name not in (MANIFEST, LOG, CHUNK_META) and not rel.startswith(REPORT_DIR + "/")
 
 
 def content_digest(files: dict[str, str]) -> str:

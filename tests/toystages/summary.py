@@ -10,3 +10,17 @@ def run(ctx):
     (ctx.out_dir / "rounded.txt").write_text(f"{rounded}\n")
     ctx.metrics["rounded"] = rounded
     ctx.report.text(f"sum {total} rounded to {rounded}", title="summary")
+    ctx.report.table([{"sum": total, "rounded": rounded}], title="figures")
+    plot(ctx, [total, rounded])
+
+
+def plot(ctx, values):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(3, 2))
+    ax.bar(range(len(values)), values)
+    ctx.report.image("values.png", fig, caption="the numbers")
+    plt.close(fig)

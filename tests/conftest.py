@@ -1,0 +1,110 @@
+"""Shared fixtures: a toy project on disk and a way to call the real `facestudio` command."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared" / "datasets"
+
+TOY_DAG = {
+    "pythonpath": ["."],
+    "stages": {
+        "ingest": {"run": "toystages.ingest:run", "sources": {"data": {"include": ["takes/**"]}}, "params": {"scale": 1}},
+        "square": {"run": "toystages.square:run", "inputs": ["ingest"], "fan_out": {"item": "number", "chunk_size": 2},
+                   "params": {"power": 2}},
+        "summary": {"run": "toystages.summary:run", "inputs": ["square"], "params": {"divisor": 10},
+                    "checks": [{"check": "rounded > 0", "severity": "error"}]},
+        "final": {"run": "toystages.final:run", "inputs": ["summary"]},
+        "side": {"run": "toystages.side:run", "inputs": ["ingest"]},
+    },
+}
+
+
+def shared_dataset(name: str) -> Path:
+    """A folder of ../shared/datasets; skip where absent, but fail under CI, which must have it."""
+    path = SHARED / name
+    if not path.exists():
+        if os.environ.get("CI"):
+            pytest.fail(f"{path} is missing: CI must run beside ../shared/datasets")
+        pytest.skip(f"{path} not present (the shared datasets sit beside the checkout)")
+    return path
+
+
+@dataclass
+class ToyProject:
+    root: Path
+    log: Path = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.log = self.root / "executions.log"
+
+    @property
+    def spec(self) -> Path:
+        return self.root / "toy.yaml"
+
+    @property
+    def store(self) -> Path:
+        return self.root / "store"
+
+    def fs(self, *args: str, check: bool = True, env: dict | None = None, timeout: float = 300) -> subprocess.CompletedProcess:
+        full_env = {**os.environ, "TOY_LOG": str(self.log), "PYTHONUNBUFFERED": "1", **(env or {})}
+        proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=self.root, env=full_env,
+                              capture_output=True, text=True, timeout=timeout)
+        if check and proc.returncode != 0:
+            raise AssertionError(f"facestudio {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
+        return proc
+
+    def run(self, *extra: str, check: bool = True) -> dict:
+        proc = self.fs("run", "--dataset", str(self.spec), "--store", str(self.store), "--json", *extra, check=check)
+        return json.loads(proc.stdout)
+
+    def status(self) -> dict:
+        proc = self.fs("status", "--dataset", str(self.spec), "--store", str(self.store), "--json")
+        return {k: v["state"] for k, v in json.loads(proc.stdout)["stages"].items()}
+
+    def executions(self) -> list[str]:
+        lines = self.log.read_text().splitlines() if self.log.exists() else []
+        self.log.unlink(missing_ok=True)
+        return lines
+
+    def write_dag(self, dag: dict) -> None:
+        (self.root / "dag.yaml").write_text(yaml.safe_dump(dag, sort_keys=False))
+
+    def write_spec(self, spec: dict) -> None:
+        self.spec.write_text(yaml.safe_dump(spec, sort_keys=False))
+
+    def set_number(self, take: str, n: int, value: int) -> None:
+        path = self.root / "data" / "takes" / take / f"{n}.txt"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(f"{value}\n")
+
+
+def ran(summary: dict) -> set[str]:
+    return {name for name, s in summary["stages"].items() if s["state"] == "ran"}
+
+
+def digests(summary: dict) -> dict[str, str]:
+    return {name: s["digest"] for name, s in summary["stages"].items()}
+
+
+@pytest.fixture
+def toy(tmp_path: Path) -> ToyProject:
+    project = ToyProject(tmp_path / "project")
+    project.root.mkdir()
+    shutil.copytree(REPO / "tests" / "toystages", project.root / "toystages")
+    for n in range(1, 6):
+        project.set_number("a", n, n)
+        project.set_number("b", n, 10 * n)
+    project.write_dag(TOY_DAG)
+    project.write_spec({"name": "toy", "dag": "dag.yaml", "sources": {"data": "data"}})
+    return project

@@ -1,0 +1,190 @@
+"""Crash safety, the store lock, Dask, failures, checks, verify and gc."""
+
+from __future__ import annotations
+
+import copy
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import TOY_DAG, ToyProject, digests, ran
+
+
+def _start_slow_run(toy: ToyProject, slow_item: str) -> tuple[subprocess.Popen, str]:
+    marker = toy.root / "in-chunk.marker"
+    env = {**os.environ, "TOY_LOG": str(toy.log), "TOY_SLOW_MARKER": str(marker), "TOY_SLOW_ITEM": slow_item}
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "run", "--dataset", str(toy.spec), "--store",
+                             str(toy.store), "--workers", "1"], cwd=toy.root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not marker.exists():
+        assert proc.poll() is None, proc.communicate()
+        assert time.time() < deadline, "the slow chunk never started"
+        time.sleep(0.05)
+    return proc, str(marker)
+
+
+def _artifacts(store, stage):
+    folder = store / stage
+    return sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) if folder.exists() else []
+
+
+def test_sigkill_mid_chunk_leaves_no_partial_artifact_and_resumes(toy, tmp_path):
+    proc, _ = _start_slow_run(toy, "takes/b/3")
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert _artifacts(toy.store, "ingest")  # finished before the kill
+    assert _artifacts(toy.store, "square") == []
+    finished_chunks = list((toy.store / "square" / ".chunks").iterdir())
+    assert len(finished_chunks) == 4  # a/1-2, a/3-4, a/5, b/1-2 were done; b/3-4 was being written
+
+    locked = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+    assert locked.returncode == 2
+    assert "stale lock" in locked.stderr and f"pid {proc.pid}" in locked.stderr
+    assert "facestudio unlock --store" in locked.stderr
+    toy.fs("unlock", "--store", str(toy.store))
+
+    resumed = toy.run()
+    assert resumed["stages"]["square"]["chunks_reused"] == 4
+    assert resumed["stages"]["square"]["chunks_computed"] == 2
+    clean = ToyProject(toy.root)
+    clean_store = tmp_path / "clean-store"
+    uninterrupted = clean.fs("run", "--dataset", str(toy.spec), "--store", str(clean_store), "--json")
+    import json
+
+    assert digests(json.loads(uninterrupted.stdout)) == digests(resumed)
+    assert toy.fs("verify", "--store", str(toy.store)).returncode == 0
+
+
+def test_second_run_on_a_locked_store_fails_at_once(toy):
+    proc, _ = _start_slow_run(toy, "takes/a/1")
+    try:
+        t0 = time.time()
+        second = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+        assert second.returncode == 2
+        assert time.time() - t0 < 30
+        assert f"locked by pid {proc.pid}" in second.stderr
+        refused = toy.fs("unlock", "--store", str(toy.store), check=False)
+        assert refused.returncode == 2 and "still running" in refused.stderr
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_dask_executor_gives_the_same_digests_as_local(toy):
+    local = toy.run("--workers", "2")
+    toy_dask = ToyProject(toy.root)
+    dask_store = toy.root / "dask-store"
+    import json
+
+    proc = toy_dask.fs("run", "--dataset", str(toy.spec), "--store", str(dask_store), "--executor", "dask",
+                       "--workers", "2", "--json", timeout=300)
+    on_dask = json.loads(proc.stdout)
+    assert on_dask["stages"]["square"]["chunks_computed"] == 6
+    assert digests(on_dask) == digests(local)
+
+
+def test_failing_stage_blocks_dependents_only(toy):
+    dag = copy.deepcopy(TOY_DAG)
+    dag["stages"]["side"]["run"] = "toystages.failing:run"
+    dag["stages"]["after_side"] = {"run": "toystages.final:run", "inputs": ["side"]}
+    toy.write_dag(dag)
+    summary = toy.run(check=False)
+    assert not summary["ok"]
+    assert summary["stages"]["side"]["state"] == "failed"
+    assert "toy failure" in summary["stages"]["side"]["message"]
+    assert summary["stages"]["after_side"]["state"] == "blocked"
+    assert summary["stages"]["final"]["state"] == "ran"
+    log = toy.store / "failed" / "side" / summary["stages"]["side"]["key"] / "log.txt"
+    assert "RuntimeError: toy failure" in log.read_text()
+    assert toy.status()["side"] == "failed"
+    assert not list((toy.store / "tmp").iterdir())
+
+
+def test_error_check_stops_dependents_and_warn_does_not(toy):
+    toy.write_spec({"name": "toy", "dag": "dag.yaml", "sources": {"data": "data"}, "params": {"ingest": {"scale": 0}}})
+    proc = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+    assert proc.returncode == 1
+    assert "rounded > 0: FAILED with rounded = 0" in proc.stderr
+    summary = toy.run(check=False)
+    assert summary["stages"]["summary"]["state"] == "check_failed"
+    assert summary["stages"]["final"]["state"] == "blocked"
+    assert "rounded > 0" in summary["stages"]["final"]["message"]
+    dag = copy.deepcopy(TOY_DAG)
+    dag["stages"]["summary"]["checks"] = [{"check": "rounded > 0", "severity": "warn"}]
+    toy.write_dag(dag)
+    warned = toy.run()
+    assert warned["stages"]["final"]["state"] == "ran"
+    assert warned["stages"]["summary"]["checks"][0]["passed"] is False
+
+
+def test_verify_names_a_corrupted_file(toy):
+    summary = toy.run()
+    assert toy.fs("verify", "--store", str(toy.store)).returncode == 0
+    target = toy.store / "final" / summary["stages"]["final"]["key"] / "final.txt"
+    target.write_text("tampered\n")
+    proc = toy.fs("verify", "--store", str(toy.store), check=False)
+    assert proc.returncode == 1
+    assert str(target) in proc.stderr.replace("\n", "") and "corrupted" in proc.stderr
+
+
+def test_gc_keeps_what_the_latest_run_uses(toy):
+    toy.run()
+    toy.write_spec({"name": "toy", "dag": "dag.yaml", "sources": {"data": "data"}, "params": {"square": {"power": 3}}})
+    latest = toy.run()
+    assert len(_artifacts(toy.store, "square")) == 2
+    proc = toy.fs("gc", "--store", str(toy.store), "--keep-last", "1")
+    assert "removed" in proc.stderr
+    assert _artifacts(toy.store, "square") == [latest["stages"]["square"]["key"]]
+    assert len(list((toy.store / "square" / ".chunks").iterdir())) == 6
+    assert set(toy.status().values()) == {"cached"}
+    assert toy.fs("verify", "--store", str(toy.store)).returncode == 0
+    assert toy.fs("gc", "--store", str(toy.store), "--keep-last", "0", check=False).returncode == 2
+
+
+@pytest.mark.parametrize("mutate, expected", [
+    (lambda d: d["stages"]["final"].update(inputs=["sumary"]), "unknown input 'sumary'"),
+    (lambda d: d["stages"]["ingest"].update(inputs=["final"]), "cycle in the stage graph"),
+    (lambda d: d["stages"]["side"].update(run="toystages.side:nope"), "has no function 'nope'"),
+    (lambda d: d["stages"]["side"].update(run="toystages.missing:run"), "module 'toystages.missing' not found"),
+    (lambda d: d["stages"]["side"].update(run="no colon"), "must be 'package.module:function'"),
+    (lambda d: d["stages"]["side"].update(colour="red"), "Extra inputs are not permitted"),
+    (lambda d: d["stages"]["summary"].update(checks=["rounded >> 3"]), "not of the form"),
+    (lambda d: d["stages"]["square"]["fan_out"].update(chunk_size=0), "greater than or equal to 1"),
+])
+def test_bad_dag_gives_one_clear_error_with_line(toy, mutate, expected):
+    dag = copy.deepcopy(TOY_DAG)
+    mutate(dag)
+    toy.write_dag(dag)
+    proc = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert expected in proc.stderr
+    assert "dag.yaml:" in proc.stderr and "Traceback" not in proc.stderr
+    assert not toy.store.exists()
+
+
+@pytest.mark.parametrize("spec_text, expected", [
+    ("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  square: {power: two}\n", "toy.yaml:5: param square.power must be int"),
+    ("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  square: {powr: 2}\n", "has no param 'powr'"),
+    ("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  nostage: {a: 1}\n", "params for unknown stage 'nostage'"),
+    ("name: toy\ndag: dag.yaml\nsources: {data: nowhere}\n", "toy.yaml:3: source 'data':"),
+    ("name: toy\ndag: dag.yaml\n", "reads source 'data', which this dataset does not give"),
+    ("name: toy\ndag: missing.yaml\nsources: {data: data}\n", "toy.yaml:2: dag file"),
+    ("name: [toy\n", "invalid YAML"),
+    ("dag: dag.yaml\n", "name: Field required"),
+])
+def test_bad_dataset_spec_gives_one_clear_error(toy, spec_text, expected):
+    toy.spec.write_text(spec_text)
+    proc = toy.fs("status", "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert expected in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_missing_dataset_file(toy):
+    proc = toy.fs("run", "--dataset", "nope.yaml", "--store", str(toy.store), check=False)
+    assert proc.returncode == 2 and "nope.yaml: no such file" in proc.stderr
