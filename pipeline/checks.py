@@ -22,6 +22,7 @@ class CheckSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     check: str
     severity: Severity = "error"
+    optional: bool = False  # skipped, not failed, where the metric is not recorded (e.g. ground-truth metrics)
 
     @model_validator(mode="before")
     @classmethod
@@ -60,7 +61,12 @@ def evaluate(checks: list[CheckSpec], metrics: Mapping[str, Any]) -> list[CheckR
     for spec in checks:
         metric, op, threshold = spec.parts
         value = metrics.get(metric)
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(float(value)):
+        missing = not isinstance(value, (int, float)) or isinstance(value, bool) or math.isnan(float(value))
+        if missing and spec.optional:
+            results.append(CheckResult(spec.check, spec.severity, metric, None, True,
+                                       f"{spec.check}: skipped, {metric!r} is not recorded for this dataset"))
+            continue
+        if missing:
             results.append(CheckResult(spec.check, spec.severity, metric, None, False,
                                        f"{spec.check}: metric {metric!r} was not recorded"))
             continue

@@ -285,8 +285,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _extension_modules() -> list[str]:
+    """Modules named by the project dag.yaml's `commands:` that add domain commands to this CLI."""
+    import yaml
+
+    from .spec import DEFAULT_DAG
+
+    try:
+        return list((yaml.safe_load(DEFAULT_DAG.read_text()) or {}).get("commands", []))
+    except (OSError, yaml.YAMLError):
+        return []
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    import importlib
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    for module in _extension_modules():
+        COMMANDS.update(importlib.import_module(module).add_commands(sub))
+    args = parser.parse_args(argv)
     try:
         return COMMANDS[args.command](args)
     except UserError as exc:

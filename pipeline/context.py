@@ -69,12 +69,12 @@ class Report:
         self.blocks.append({"kind": "table", "title": title, "rows": rows})
 
     def image(self, name: str, source: Any, caption: str = "") -> Path:
-        """Add an image: `source` is a matplotlib figure or a path to copy; `name` its file name."""
+        """Add an image: a matplotlib figure, or a file (copied unless it already is `report/name`)."""
         self.dir.mkdir(parents=True, exist_ok=True)
         target = self.dir / name
         if hasattr(source, "savefig"):
             source.savefig(target, dpi=110, bbox_inches="tight", metadata={"Software": None} if name.endswith(".png") else None)
-        else:
+        elif Path(source).resolve() != target.resolve():
             shutil.copyfile(source, target)
         self.blocks.append({"kind": "image", "file": name, "caption": caption})
         return target

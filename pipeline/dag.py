@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import importlib.machinery
 import importlib.util
 import re
 import sys
@@ -53,6 +54,8 @@ class StageSpec(BaseModel):
     checks: list[CheckSpec] = []
     version: str | None = None
     code: list[str] = Field(default=[], description="further modules whose source enters the code digest")
+    select: dict[str, list[str]] = Field(
+        default={}, description="input -> globs: the stage reads only these files of that input, and only they enter its key")
 
     @field_validator("run")
     @classmethod
@@ -74,6 +77,7 @@ class DagFile(BaseModel):
     pythonpath: list[str] = Field(default=[], description="folders, relative to dag.yaml, holding stage modules")
     sources: dict[str, str] = Field(default={}, description="default source paths relative to dag.yaml")
     benchmarks: list[str] = Field(default=[], description="modules registering `facestudio bench` benchmarks")
+    commands: list[str] = Field(default=[], description="modules adding commands to `facestudio` (add_commands(subparsers))")
     stages: dict[str, StageSpec]
 
 
@@ -143,13 +147,14 @@ def ensure_pythonpath(paths: list[str]) -> None:
 
 
 def module_files(module: str) -> list[Path]:
-    """The source files of a module: the file itself, or every .py file of a package."""
+    """The source files of a module: the file itself, or every file of a package (its data files too)."""
     spec = importlib.util.find_spec(module)
     if spec is None or spec.origin is None:
         raise ModuleNotFoundError(module)
     origin = Path(spec.origin)
     if spec.submodule_search_locations:
-        return sorted(origin.parent.rglob("*.py"))
+        return sorted(p for p in origin.parent.rglob("*")
+                      if p.is_file() and "__pycache__" not in p.parts and p.suffix not in (".pyc", ".pyo"))
     return [origin]
 
 
@@ -161,11 +166,15 @@ def _top_level_functions(path: Path) -> set[str]:
     return names
 
 
-def _check_function(doc: YamlDocument, loc: tuple, module: str, function: str) -> None:
+def _find_spec(module: str) -> importlib.machinery.ModuleSpec | None:
     try:
-        spec = importlib.util.find_spec(module)
+        return importlib.util.find_spec(module)
     except (ModuleNotFoundError, ValueError):
-        spec = None
+        return None
+
+
+def _check_function(doc: YamlDocument, loc: tuple, module: str, function: str) -> None:
+    spec = _find_spec(module)
     if spec is None or spec.origin is None:
         raise doc.error(loc, f"module {module!r} not found (pythonpath: {sys.path[:3]}...)")
     if function not in _top_level_functions(Path(spec.origin)):
@@ -218,6 +227,9 @@ def load_dag(path: Path) -> Dag:
         for i, inp in enumerate(stage.spec.inputs):
             if inp not in stages:
                 raise doc.error(loc + ("inputs", i), f"stage {name!r}: unknown input {inp!r} (stages: {', '.join(stages)})")
+        for inp in stage.spec.select:
+            if inp not in stage.spec.inputs:
+                raise doc.error(loc + ("select", inp), f"stage {name!r}: select names {inp!r}, which is not an input")
         fan = stage.spec.fan_out
         if fan is not None:
             if not stage.spec.inputs:
@@ -234,7 +246,7 @@ def load_dag(path: Path) -> Dag:
             _check_function(doc, loc + ("fan_out",), stage.module, stage.spec.fan_out.items)
             _check_function(doc, loc + ("fan_out",), stage.module, stage.spec.fan_out.chunk)
         for i, extra in enumerate(stage.spec.code):
-            if importlib.util.find_spec(extra) is None:
+            if _find_spec(extra) is None:
                 raise doc.error(loc + ("code", i), f"stage {name!r}: code module {extra!r} not found")
     dag.order = _topological_order(doc, stages)
     return dag

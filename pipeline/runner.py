@@ -25,7 +25,7 @@ from .errors import UserError
 from .executors import ChunkTask, Executor, InlineExecutor, load_function, read_chunk_meta
 from .keys import chunk_key, code_version, stage_key
 from .lock import StoreLock
-from .sources import SourceSet, select_sources
+from .sources import SourceSet, glob_regex, select_sources
 from .spec import Dataset
 from .store import CHUNK_META, LOG, ArtifactStore, content_digest, hash_tree, link_tree
 
@@ -100,22 +100,35 @@ class Engine:
         manifest = self.store.manifest(stage, key)
         return manifest["digest"] if manifest else None
 
+    def _input_digests(self, stage: Stage, states: dict[str, Any]) -> dict[str, str]:
+        """What each input contributes to the key: its content digest, or that of its selected files."""
+        out = {}
+        for inp in stage.spec.inputs:
+            key, digest = states[inp]
+            patterns = stage.spec.select.get(inp)
+            if patterns:
+                manifest = self.store.manifest(inp, key) or {"files": {}}
+                regexes = [glob_regex(p) for p in patterns]
+                digest = content_digest({r: d for r, d in manifest["files"].items() if any(x.match(r) for x in regexes)})
+            out[inp] = digest
+        return out
+
     # --- status ---
     def plan(self) -> list[StageState]:
         """Each stage's state without running anything: cached, stale, missing or failed."""
-        digests: dict[str, str] = {}
+        done: dict[str, tuple[str, str]] = {}
         seen = {r["stage"] for r in self.catalog.artifacts()}
         out = []
         for name in self.dag.order:
             stage = self.dag.stages[name]
-            if not all(i in digests for i in stage.spec.inputs):
+            if not all(i in done for i in stage.spec.inputs):
                 out.append(StageState(name, "stale" if name in seen else "missing",
-                                      message="waits for " + ", ".join(i for i in stage.spec.inputs if i not in digests)))
+                                      message="waits for " + ", ".join(i for i in stage.spec.inputs if i not in done)))
                 continue
-            key = self.key_for(stage, {i: digests[i] for i in stage.spec.inputs})
+            key = self.key_for(stage, self._input_digests(stage, done))
             digest = self._cached_digest(name, key)
             if digest is not None:
-                digests[name] = digest
+                done[name] = (key, digest)
                 row = self.catalog.artifact(name, key)
                 out.append(StageState(name, "cached", key, digest, seconds=row["seconds"] if row else 0.0))
                 continue
@@ -183,13 +196,13 @@ class Engine:
                 if decision is None or decision["decision"] != "approve":
                     return StageState(name, "awaiting_approval",
                                       message=f"{inp} {states[inp].key} needs a QA approval: facestudio qa approve {inp}")
-        input_digests = {i: states[i].digest for i in stage.spec.inputs}
+        input_digests = self._input_digests(stage, {i: (states[i].key, states[i].digest) for i in stage.spec.inputs})
         key = self.key_for(stage, input_digests)
         manifest = None if forced else self.store.manifest(name, key)
         if manifest is not None:
             state = StageState(name, "cached", key, manifest["digest"], seconds=0.0)
         else:
-            state, manifest = self._execute(stage, key, states, forced, executor, run_id)
+            state, manifest = self._execute(stage, key, states, input_digests, forced, executor, run_id)
             if manifest is None:
                 return state
         results = [r.to_json() for r in evaluate(stage.spec.checks, manifest["metrics"])]
@@ -205,8 +218,8 @@ class Engine:
         return {i: InputArtifact(i, states[i].key, states[i].digest, self.store.artifact_dir(i, states[i].key))
                 for i in stage.spec.inputs}
 
-    def _execute(self, stage: Stage, key: str, states: dict[str, StageState], forced: bool,
-                 executor: Executor, run_id: int) -> tuple[StageState, dict[str, Any] | None]:
+    def _execute(self, stage: Stage, key: str, states: dict[str, StageState], input_digests: dict[str, str],
+                 forced: bool, executor: Executor, run_id: int) -> tuple[StageState, dict[str, Any] | None]:
         name = stage.name
         tmp = self.store.new_tmp(name)
         logger = logging.getLogger(f"facestudio.stage.{name}")
@@ -223,7 +236,7 @@ class Engine:
             logger.info("stage %s key %s (code %s) on %s", name, key, self.code(stage), socket.gethostname())
             known: dict[str, str] = {}
             if stage.spec.fan_out is not None:
-                known = self._run_chunks(stage, ctx, forced, executor, state)
+                known = self._run_chunks(stage, ctx, input_digests, forced, executor, state)
             load_function(stage.module, stage.function, self.dag.pythonpath)(ctx)
             ctx.report.save()
             seconds = time.perf_counter() - started
@@ -264,14 +277,14 @@ class Engine:
         finally:
             logger.removeHandler(handler)
 
-    def _run_chunks(self, stage: Stage, ctx: StageContext, forced: bool, executor: Executor,
-                    state: StageState) -> dict[str, str]:
+    def _run_chunks(self, stage: Stage, ctx: StageContext, input_digests: dict[str, str], forced: bool,
+                    executor: Executor, state: StageState) -> dict[str, str]:
         """Compute the missing chunks, link every chunk into the artifact; returns their known digests."""
         fan = stage.spec.fan_out
         assert fan is not None
         items = load_function(stage.module, fan.items, self.dag.pythonpath)(ctx)
         chunks = make_chunks(items, fan.chunk_size)
-        fixed = {i: ctx.inputs[i].digest for i in stage.spec.inputs if i not in stage.over}
+        fixed = {i: d for i, d in input_digests.items() if i not in stage.over}
         sources = {n: s.digest for n, s in ctx.sources.items()}
         code = self.code(stage)
         keys = [chunk_key(stage, code, ctx.params, fixed, sources, [(i.id, i.digest) for i in c]) for c in chunks]

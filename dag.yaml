@@ -1,0 +1,26 @@
+# The stage graph. Each stage: `run` (module:function), inputs, sources (dataset files whose content
+# enters the key), params (defaults; a dataset spec may override them), checks (QA thresholds), and
+# `code` (shared modules whose source also enters the stage's code digest).
+sources:
+  label_table: datasets/visemes.yaml
+benchmarks: [stages.capture.bench]
+commands: [stages.capture.cli]
+stages:
+  capture:
+    run: stages.capture:run
+    description: >-
+      Ingest a studio recording into the frame store (decode once, validate everything first),
+      or render the synthetic studio in the studio layout and ingest that.
+    sources:
+      recording: {include: [session.yaml, "calib/**", "takes/**", "ground_truth/**"], optional: true}
+      label_table: {include: ["**"]}
+    params:
+      mode: synthetic
+      seed: 0
+      decode_workers: 2
+      synthetic: {}
+    code: [stages.labels, stages.annotation_files, stages.ground_truth, calibration.boards]
+    checks:
+      - {check: "cameras >= 2", severity: error}
+      - {check: "frames > 0", severity: error}
+      - {check: "board_gt_rms_px < 0.3", severity: warn, optional: true}

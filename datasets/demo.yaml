@@ -1,0 +1,23 @@
+# The `demo` synthetic preset (`make demo`): 12 cameras in pairs over three rings, a few hundred
+# frames, 30 annotated sequences (24 words, 6 expression performances).
+name: demo
+dag: ../dag.yaml
+params:
+  capture:
+    mode: synthetic
+    seed: 2
+    synthetic:
+      studio:
+        rings:
+          - {elevation_deg: -20, azimuths_deg: [0]}
+          - {elevation_deg: 0, azimuths_deg: [-45, -15, 15, 45]}
+          - {elevation_deg: 20, azimuths_deg: [0]}
+        width: 400
+        height: 300
+        focal_px: 1150
+      script:
+        fps: 25
+        speech_takes: 4
+        words_per_take: 6
+        expression_takes: [[smile, sad, disgust], [blowcheeks, openmouth, smile]]
+      board_captures: 15

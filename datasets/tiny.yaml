@@ -1,0 +1,21 @@
+# The `tiny` synthetic preset: 6 cameras, under 100 frames; what the tests run end to end.
+name: tiny
+dag: ../dag.yaml
+params:
+  capture:
+    mode: synthetic
+    seed: 1
+    synthetic:
+      studio:
+        rings:
+          - {elevation_deg: 0, azimuths_deg: [-30, 0, 30]}
+        width: 320
+        height: 240
+        focal_px: 950
+      script:
+        fps: 25
+        speech_takes: 1
+        words_per_take: 3
+        expression_takes: [[smile]]
+        rest_frames: [3, 6]
+      board_captures: 8

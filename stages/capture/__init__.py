@@ -1,0 +1,83 @@
+"""capture: ingest a studio recording, or render the synthetic studio and ingest that.
+
+Artifact:
+    session.json                      fps, cameras, resolution, board, takes with frame counts
+    frames/<take>/<camera>/<n>.png    the frame store (decoded once)
+    calib/<camera>/<n>.png            board captures
+    recording/                        synthetic only: the studio layout that was ingested (export-recording copies it)
+    rig/, annotations/                synthetic only: the actor rig and the annotators' files
+    ground_truth/                     synthetic (or an exported synthetic recording) only; read via stages.ground_truth
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from pipeline.context import StageContext
+from pipeline.errors import UserError
+
+
+def run(ctx: StageContext) -> None:
+    from stages.labels import load_label_table
+
+    from .recording import ingest, validate_recording
+    from .report import write_report
+
+    mode = ctx.params["mode"]
+    started = time.perf_counter()
+    if mode == "synthetic":
+        from .synthetic import SyntheticSpec, render_recording
+
+        try:
+            spec = SyntheticSpec.model_validate(ctx.params["synthetic"])
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            raise UserError(f"capture param synthetic.{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+        table = load_label_table(ctx.sources["label_table"].path("visemes.yaml"))
+        root = ctx.out_dir / "recording"
+        ctx.log.info("rendering the synthetic studio into %s", root)
+        progress = ctx.progress.start(1, "render")
+        summary = render_recording(spec, table, root, ctx.params["seed"],
+                                   lambda what, done, total: _update(progress, done, total))
+        render_seconds = time.perf_counter() - started
+        ctx.metrics["render_camera_frames_per_s"] = summary["camera_frames"] / render_seconds
+        for sub in ("rig", "annotations", "ground_truth"):
+            shutil.copytree(root / sub, ctx.out_dir / sub)
+    elif mode == "recording":
+        source = ctx.sources["recording"]
+        if source.root is None:
+            raise UserError("capture: mode is 'recording' but the dataset gives no `recording` source folder")
+        root = source.root
+        summary = None
+        if (root / "ground_truth").is_dir():
+            shutil.copytree(root / "ground_truth", ctx.out_dir / "ground_truth")
+    else:
+        raise UserError(f"capture: mode must be 'synthetic' or 'recording', not {mode!r}")
+    recording = validate_recording(root)
+    jobs = sum(len(t.videos) for t in recording.takes)
+    progress = ctx.progress.start(jobs, "decode")
+    t0 = time.perf_counter()
+    session = ingest(recording, ctx.out_dir, workers=ctx.params["decode_workers"], progress=progress.advance)
+    decode_seconds = time.perf_counter() - t0
+    frames = sum(session["takes"].values())
+    ctx.metrics.update({"cameras": len(session["cameras"]), "takes": len(session["takes"]), "frames": frames,
+                        "camera_frames": frames * len(session["cameras"]),
+                        "decode_camera_frames_per_s": frames * len(session["cameras"]) / decode_seconds,
+                        "board_captures": max((len(v) for v in session["board_captures"].values()), default=0)})
+    ctx.log.info("ingested %d takes, %d frames x %d cameras", len(session["takes"]), frames, len(session["cameras"]))
+    write_report(ctx, session)
+
+
+def _update(progress, done: int, total: int) -> None:
+    if progress.total != total:
+        progress.start(total, "render")
+    progress.advance(done - progress.done)
+
+
+def recording_path(artifact: Path) -> Path:
+    """Where a synthetic capture artifact keeps the studio layout it ingested."""
+    return artifact / "recording"

@@ -1,0 +1,116 @@
+"""The synthetic studio's camera rig: pairs of cameras in rings (low, eye level, high), after the paper.
+
+Every camera has its own intrinsics with real lens distortion (OpenCV 5-coefficient model) and its
+own colour gains. Conventions: OpenCV cameras (x right, y down, z forward), world-to-camera R, t,
+pixel centres at integer coordinates, metres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+
+class RingSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    elevation_deg: float
+    azimuths_deg: list[float]
+
+
+class RigSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    rings: list[RingSpec]
+    distance: float = 1.0  # metres from the head centre
+    baseline: float = 0.12  # metres between the two cameras of a pair
+    width: int = 320
+    height: int = 240
+    focal_px: float = 700.0
+    focal_jitter: float = 0.03
+    centre_jitter_px: float = 4.0
+    k1_range: tuple[float, float] = (-0.18, 0.06)
+    k2_range: tuple[float, float] = (-0.05, 0.12)
+    tangential: float = 0.0015
+    gain_jitter: float = 0.05
+
+
+@dataclass
+class Camera:
+    id: str
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    gain: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    def to_json(self) -> dict:
+        return {"id": self.id, "width": self.width, "height": self.height, "model": "opencv5",
+                "K": self.K.tolist(), "dist": self.dist.tolist(), "R": self.R.tolist(), "t": self.t.tolist(),
+                "gain": self.gain.tolist()}
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Camera":
+        return cls(d["id"], int(d["width"]), int(d["height"]), np.array(d["K"], float), np.array(d["dist"], float),
+                   np.array(d["R"], float), np.array(d["t"], float), np.array(d.get("gain", [1, 1, 1]), float))
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """World points (N, 3) to distorted pixels (N, 2)."""
+        import cv2
+
+        rvec, _ = cv2.Rodrigues(self.R)
+        px, _ = cv2.projectPoints(points.reshape(-1, 1, 3).astype(np.float64), rvec, self.t.astype(np.float64),
+                                  self.K, self.dist)
+        return px.reshape(-1, 2)
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> tuple[np.ndarray, np.ndarray]:
+    """World-to-camera R, t of an OpenCV camera at `centre` looking at `target`, image up along `up`."""
+    z = target - centre
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])
+    return R, -R @ centre
+
+
+def make_rig(spec: RigSpec, rng: np.random.Generator, target: np.ndarray = np.array([0.0, 0.0, 0.02])) -> list[Camera]:
+    cameras = []
+    ring_names = {0: "eye"}
+    for ring in spec.rings:
+        name = ring_names.get(int(np.sign(ring.elevation_deg)), "high" if ring.elevation_deg > 0 else "low")
+        for az in ring.azimuths_deg:
+            el, a = np.radians(ring.elevation_deg), np.radians(az)
+            direction = np.array([np.cos(el) * np.sin(a), np.sin(el), np.cos(el) * np.cos(a)])
+            tangent = np.array([np.cos(a), 0.0, -np.sin(a)])
+            for side, letter in ((-1, "l"), (1, "r")):
+                centre = target + spec.distance * direction + side * spec.baseline / 2 * tangent
+                R, t = look_at(centre, target)
+                f = spec.focal_px * (1 + rng.uniform(-spec.focal_jitter, spec.focal_jitter))
+                K = np.array([[f * (1 + rng.uniform(-0.002, 0.002)), 0, (spec.width - 1) / 2 + rng.uniform(-1, 1) * spec.centre_jitter_px],
+                              [0, f, (spec.height - 1) / 2 + rng.uniform(-1, 1) * spec.centre_jitter_px],
+                              [0, 0, 1]])
+                dist = np.array([rng.uniform(*spec.k1_range), rng.uniform(*spec.k2_range),
+                                 rng.uniform(-1, 1) * spec.tangential, rng.uniform(-1, 1) * spec.tangential, 0.0])
+                gain = 1 + rng.uniform(-spec.gain_jitter, spec.gain_jitter, 3)
+                cam_id = f"{name}_{'m' if az < 0 else 'p'}{abs(az):03.0f}_{letter}"
+                cameras.append(Camera(cam_id, spec.width, spec.height, K, dist, R, t, gain))
+    return cameras
+
+
+def axis_angle_matrix(rvec: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
+
+
+def pose_matrix(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A 6-D rigid pose (translation 3, axis-angle 3) as rotation matrix and translation (model to world)."""
+    return axis_angle_matrix(pose[3:6]), np.asarray(pose[:3], dtype=np.float64)

@@ -1,0 +1,164 @@
+"""The synthetic studio: renders a recording, in the studio's own layout, with exact ground truth.
+
+It writes what a studio delivers (session.yaml, calib/, takes/*.mp4, annotations/, rig/) plus
+ground_truth/ (cameras, per-frame pose and rig weights, 2-D and 3-D landmarks, board poses, label
+tracks). The capture stage then ingests that folder exactly as it ingests a real recording.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field
+
+from calibration.boards import BoardSpec, parse_board
+from stages.annotation_files import Interval, write_eaf, write_textgrid
+from stages.labels import LabelTable
+
+from .performance import ScriptSpec, Take, build_script, frame_labels
+from .render import Material, Renderer, sensor
+from .rig import CONTROLS, Rig, procedural_head, write_rig
+from .studio import Camera, RigSpec, look_at, make_rig, pose_matrix
+
+BACKGROUND = (0.36, 0.38, 0.41)
+
+
+class SyntheticSpec(BaseModel):
+    """The recipe of a synthetic recording (the `synthetic` param of the capture stage)."""
+
+    model_config = ConfigDict(extra="forbid")
+    actor: str = "synthetic-actor"
+    studio: RigSpec
+    script: ScriptSpec = Field(default_factory=ScriptSpec)
+    board: str = "charuco:5x7:40mm:30mm:DICT_6X6_250"
+    board_captures: int = 8
+    board_tilt_deg: float = 35.0
+    noise_sigma: float = 0.006
+    blur_sigma: float = 0.5
+    supersample: int = 2
+    texture_size: int = 1024
+
+
+def board_poses(n: int, tilt_deg: float, rng: np.random.Generator, board: BoardSpec) -> list[np.ndarray]:
+    """Board-to-world 4x4 poses near where the actor sits, facing the cameras with varied tilt."""
+    poses = []
+    w, h = board.size
+    for _ in range(n):
+        centre = np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.05, 0.05), rng.uniform(-0.02, 0.12)])
+        facing = np.array([np.sin(np.radians(rng.uniform(-30, 30))), np.sin(np.radians(rng.uniform(-15, 15))), 1.0])
+        R_face, _ = look_at(centre + facing, centre)  # camera-like frame looking back at the board
+        tilt = np.radians(rng.uniform(-tilt_deg, tilt_deg, 2))
+        roll = np.radians(rng.uniform(-25, 25))
+        import cv2
+
+        R_tilt = cv2.Rodrigues(np.array([tilt[0], tilt[1], roll]))[0]
+        R = R_face.T @ R_tilt  # board x, y, z = the viewing frame's axes: z into the board
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = centre - R @ np.array([w / 2, h / 2, 0.0])
+        poses.append(T)
+    return poses
+
+
+def _board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
+    img = board.image(px_per_m=6000, margin=margin)
+    rgb = np.repeat(img[..., None], 3, axis=2)
+    w, h = board.size
+    corners = np.array([[-margin, -margin, 0], [w + margin, -margin, 0], [w + margin, h + margin, 0], [-margin, h + margin, 0]])
+    uvs = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)
+    faces = np.array([[0, 2, 1], [0, 3, 2]], np.int32)  # facing -z of the board: towards the viewer
+    mesh = renderer.mesh(faces, uvs, rgb, Material(ambient=0.55, specular=0.02, shininess=8), 4)
+    return mesh, corners
+
+
+def _head_world(rig: Rig, weights: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    R, t = pose_matrix(pose)
+    return rig.deformed(weights) @ R.T + t
+
+
+def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: int,
+                     progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
+    """Render the whole synthetic recording into `out` in the studio layout; returns a summary."""
+    from .recording import write_video
+
+    rng = np.random.default_rng(seed)
+    rig = procedural_head(texture_size=spec.texture_size, seed=seed)
+    cameras = make_rig(spec.studio, rng)
+    board = parse_board(spec.board)
+    takes = build_script(spec.script, table, rng)
+    renderer = Renderer(supersample=spec.supersample)
+    head = renderer.mesh(rig.faces, rig.uvs, rig.albedo, Material(), len(rig.vertices))
+    gt = out / "ground_truth"
+    gt.mkdir(parents=True)
+    (gt / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in cameras]}, indent=1))
+    write_rig(rig, out / "rig")
+
+    total = sum(t.frames for t in takes) * len(cameras) + spec.board_captures * len(cameras)
+    done = 0
+
+    def tick(what: str) -> None:
+        nonlocal done
+        done += 1
+        if progress:
+            progress(what, done, total)
+
+    for take in takes:
+        frames: dict[str, list[np.ndarray]] = {c.id: [] for c in cameras}
+        lm3d = np.zeros((take.frames, 68, 3))
+        for f in range(take.frames):
+            world = _head_world(rig, take.weights[f], take.pose[f])
+            lm3d[f] = world[rig.landmarks]
+            head.update(world)
+            for ci, cam in enumerate(cameras):
+                ideal = renderer.render(cam, [head], BACKGROUND)
+                noise_rng = np.random.default_rng([seed, ci, f, len(take.name)])
+                frames[cam.id].append(sensor(ideal, cam, noise_rng, spec.noise_sigma, spec.blur_sigma))
+                tick("render")
+        for cam in cameras:
+            write_video(out / "takes" / take.name / f"{cam.id}.mp4", frames[cam.id], spec.script.fps)
+        lm2d = np.stack([cam.project(lm3d.reshape(-1, 3)).reshape(take.frames, 68, 2) for cam in cameras], axis=1)
+        labels, sequences = frame_labels(take, table)
+        np.savez(gt / f"{take.name}.npz", weights=take.weights, pose=take.pose, landmarks3d=lm3d,
+                 landmarks2d=lm2d, labels=labels)
+        (gt / f"{take.name}.labels.json").write_text(json.dumps({
+            "controls": list(CONTROLS), "cameras": [c.id for c in cameras], "labels": table.labels,
+            "frame_labels": labels.tolist(), "frame_sequences": sequences, "sequences": take.sequences,
+            "segments": [s.__dict__ for s in take.segments]}, indent=1))
+        _write_annotations(out / "annotations", take, spec.script.fps)
+
+    board_mesh, _ = _board_mesh(renderer, board)
+    poses = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
+    quad = np.array([[-0.015, -0.015, 0], [board.size[0] + 0.015, -0.015, 0],
+                     [board.size[0] + 0.015, board.size[1] + 0.015, 0], [-0.015, board.size[1] + 0.015, 0]])
+    import cv2
+
+    for n, T in enumerate(poses):
+        board_mesh.vbo.write(np.hstack([quad @ T[:3, :3].T + T[:3, 3], np.tile(-T[:3, 2], (4, 1))]).astype("f4").tobytes())
+        for ci, cam in enumerate(cameras):
+            ideal = renderer.render(cam, [board_mesh], BACKGROUND)
+            img = sensor(ideal, cam, np.random.default_rng([seed, ci, 10_000 + n]), spec.noise_sigma, spec.blur_sigma)
+            target = out / "calib" / cam.id / f"{n:03d}.png"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            tick("board")
+    (gt / "board_poses.json").write_text(json.dumps({"board": board.text, "poses": [T.tolist() for T in poses]}))
+    session = {"actor": spec.actor, "fps": spec.script.fps, "units": "m", "cameras": [c.id for c in cameras],
+               "resolution": [spec.studio.width, spec.studio.height], "board": board.text,
+               "takes": [t.name for t in takes]}
+    (out / "session.yaml").write_text(yaml.safe_dump(session, sort_keys=False))
+    return {"cameras": len(cameras), "takes": len(takes), "frames": sum(t.frames for t in takes),
+            "camera_frames": sum(t.frames for t in takes) * len(cameras), "board_captures": len(poses)}
+
+
+def _write_annotations(folder: Path, take: Take, fps: float) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    tiers: dict[str, list[Interval]] = {"phonemes": [], "words": [], "expressions": []}
+    for seg in take.segments:
+        tiers[seg.tier].append(Interval(seg.start / fps, seg.end / fps, seg.label))
+    tiers = {name: ivs for name, ivs in tiers.items() if ivs}
+    write_eaf(folder / f"{take.name}.eaf", tiers, media=f"../takes/{take.name}")
+    write_textgrid(folder / f"{take.name}.TextGrid", tiers, take.frames / fps)
