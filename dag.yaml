@@ -24,3 +24,26 @@ stages:
       - {check: "cameras >= 2", severity: error}
       - {check: "frames > 0", severity: error}
       - {check: "board_gt_rms_px < 0.3", severity: warn, optional: true}
+  facemodel:
+    run: stages.facemodel:run
+    description: >-
+      The actor rig as x0 + PCA basis B (15 components by default), UVs (xatlas when the rig has none),
+      the 68 landmark vertex ids, the texture-space ROI, and optionally a decimated mesh.
+    inputs: [capture]
+    select:
+      capture: ["rig/**"]
+    sources:
+      rig: {include: ["**"], optional: true}
+    params:
+      components: 15
+      rig_neutral: neutral.obj
+      rig_targets: targets/*.obj
+      rig_exclude: []
+      rig_landmarks: []
+      rig_scale: 1.0
+      roi: []
+      reduce_faces: 0
+    code: [stages.capture.rig]
+    checks:
+      - {check: "explained_variance >= 0.9", severity: warn}
+      - {check: "components >= 15", severity: error}

@@ -108,3 +108,29 @@ def toy(tmp_path: Path) -> ToyProject:
     project.write_dag(TOY_DAG)
     project.write_spec({"name": "toy", "dag": "dag.yaml", "sources": {"data": "data"}})
     return project
+
+
+def facestudio(*args: str, cwd: Path = REPO, check: bool = True, timeout: float = 900) -> subprocess.CompletedProcess:
+    """The real command line, as a technician runs it."""
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    if check and proc.returncode != 0:
+        raise AssertionError(f"facestudio {' '.join(args)} exited {proc.returncode}\n{proc.stdout}\n{proc.stderr}")
+    return proc
+
+
+@dataclass
+class TinyRun:
+    store: Path
+    summary: dict
+
+    def artifact(self, stage: str) -> Path:
+        return self.store / stage / self.summary["stages"][stage]["key"]
+
+
+@pytest.fixture(scope="session")
+def tiny(tmp_path_factory) -> TinyRun:
+    """The tiny synthetic preset run once through facemodel; tests share its store (read-only)."""
+    store = tmp_path_factory.mktemp("tiny") / "store"
+    proc = facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(store), "--until", "facemodel", "--json")
+    return TinyRun(store, json.loads(proc.stdout))

@@ -81,7 +81,7 @@ def mouth_strip(out: Path, session: dict, gt: GroundTruth) -> np.ndarray | None:
         x0, y0 = int(c[0] - half), int(c[1] - half * 0.75)
         crop = img[max(y0, 0):max(y0, 0) + int(half * 1.5), max(x0, 0):max(x0, 0) + int(half * 2)]
         tiles.append(_caption(cv2.resize(crop, (120, 90), interpolation=cv2.INTER_CUBIC), f"{name} {take}#{f}"))
-    return _grid(tiles, 10) if tiles else None
+    return _grid(tiles, min(10, len(tiles))) if tiles else None
 
 
 def board_sheet(out: Path, session: dict, gt: GroundTruth | None, max_cams: int = 6, max_caps: int = 4):

@@ -12,6 +12,7 @@ Frame: metres, x to the actor's left (image right for a frontal camera), y up, z
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -136,12 +137,12 @@ def _head_grid(cols: int, rows_below: int, rows_above: int):
     pos = base * np.stack([narrow, np.ones_like(narrow), np.ones_like(narrow)], -1)
     pos = pos + normal * (_face_height(x, y) * front)[..., None]
     uv = np.stack([(th + np.pi) / (2 * np.pi), 0.125 + 0.875 * (ph - phi[0]) / (phi[-1] - phi[0])], -1)
-    return pos, uv, rows_below, theta, phi
+    return pos, uv, rows_below, base, phi
 
 
 def procedural_head(cols: int = 140, rows_below: int = 44, rows_above: int = 56, texture_size: int = 1024,
                     seed: int = 0) -> Rig:
-    pos, uv, mouth_row, theta, phi = _head_grid(cols, rows_below, rows_above)
+    pos, uv, mouth_row, base, phi = _head_grid(cols, rows_below, rows_above)
     rows = pos.shape[0]
     verts = pos.reshape(-1, 3)
     uvs = uv.reshape(-1, 2)
@@ -182,7 +183,10 @@ def procedural_head(cols: int = 140, rows_below: int = 44, rows_above: int = 56,
     mouth_line = np.zeros(len(verts), bool)
     mouth_line[mouth_row * cols:(mouth_row + 1) * cols] = True
     targets = _procedural_targets(verts, parts, lower_lip, mouth_line)
-    landmarks = _procedural_landmarks(verts, parts, lower_lip, upper_lip_line, mouth_row, cols)
+    # Landmarks are picked where the texture paints the features: on the undisplaced ellipsoid.
+    painted = base.reshape(-1, 3)
+    painted = np.concatenate([painted, painted[upper_ids], verts[len(painted) + len(upper_ids):]])
+    landmarks = _procedural_landmarks(painted, parts, lower_lip, upper_lip_line, mouth_row, cols)
     albedo = paint_albedo(texture_size, phi, seed)
     return Rig(vertices=verts, faces=faces, uvs=uvs, targets=targets, landmarks=landmarks, albedo=albedo,
                parts=parts, name="procedural-head", meta={"mouth_row": int(mouth_row), "cols": cols})
@@ -404,7 +408,8 @@ def read_obj(path: Path, faces_needed: bool = True) -> ObjMesh:
         v = np.array([ln.split()[:3] for ln in v_lines], dtype=np.float64)
     except ValueError:
         raise UserError(f"{path}: a vertex line does not hold three numbers") from None
-    topology = hashlib.sha256("\n".join(f_lines).encode()).hexdigest()
+    # Topology is the vertex indices of the faces: texture and normal indices are stripped.
+    topology = hashlib.sha256(re.sub(r"/\S*", "", "\n".join(f_lines)).encode()).hexdigest()
     if not faces_needed:
         return ObjMesh(v, np.zeros((0, 3), np.int32), None, topology)
     faces, face_tex = [], []

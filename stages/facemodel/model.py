@@ -1,0 +1,98 @@
+"""The actor's face model: neutral x0, PCA basis B of expression deformations, UVs, landmarks, ROI.
+
+x = x0 + sum_k b_k B_k, with B orthonormal over the stacked vertex coordinates (metres), computed by
+SVD of the rig's expression targets (each target one sample, the neutral the reference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import UserError
+
+# Landmarks that bound the default texture-space ROI: the lower jaw, the nose base and the mouth.
+ROI_LANDMARKS = list(range(2, 15)) + list(range(31, 36)) + list(range(48, 68))
+
+
+@dataclass
+class FaceModel:
+    x0: np.ndarray  # (N, 3)
+    basis: np.ndarray  # (K, N, 3), orthonormal
+    singular_values: np.ndarray  # of all targets, descending
+    faces: np.ndarray  # (F, 3)
+    uvs: np.ndarray  # (N, 2)
+    landmarks: np.ndarray  # (68,)
+    roi: tuple[float, float, float, float]  # u0, v0, u1, v1
+    target_names: list[str]
+
+    @property
+    def explained(self) -> np.ndarray:
+        """Cumulative fraction of the targets' deformation energy explained by the first k components."""
+        energy = self.singular_values**2
+        return np.cumsum(energy) / energy.sum()
+
+    def save(self, path: Path) -> None:
+        np.savez(path, x0=self.x0, basis=self.basis, singular_values=self.singular_values, faces=self.faces,
+                 uvs=self.uvs, landmarks=self.landmarks, roi=np.array(self.roi), target_names=np.array(self.target_names))
+
+    @classmethod
+    def load(cls, path: Path) -> "FaceModel":
+        with np.load(path) as d:
+            return cls(d["x0"], d["basis"], d["singular_values"], d["faces"], d["uvs"], d["landmarks"],
+                       tuple(float(v) for v in d["roi"]), [str(n) for n in d["target_names"]])
+
+
+def pca_basis(targets: dict[str, np.ndarray], components: int) -> tuple[np.ndarray, np.ndarray]:
+    names = list(targets)
+    D = np.stack([targets[n].ravel() for n in names])  # (targets, 3N)
+    _, s, vt = np.linalg.svd(D, full_matrices=False)
+    k = min(components, len(s))
+    n = D.shape[1] // 3
+    # A sign convention makes the basis reproducible: each component's largest entry is positive.
+    signs = np.sign(vt[np.arange(k), np.abs(vt[:k]).argmax(1)])
+    return (vt[:k] * signs[:, None]).reshape(k, n, 3), s
+
+
+def default_roi(uvs: np.ndarray, landmarks: np.ndarray, margin: float = 0.15) -> tuple[float, float, float, float]:
+    pts = uvs[landmarks[ROI_LANDMARKS]]
+    lo, hi = pts.min(0), pts.max(0)
+    pad = (hi - lo) * margin
+    lo, hi = np.clip(lo - pad, 0, 1), np.clip(hi + pad, 0, 1)
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def atlas(vertices: np.ndarray, faces: np.ndarray, source: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """UVs by xatlas for a rig without them; returns (vertex map, new faces, uvs)."""
+    import xatlas
+
+    try:
+        vmapping, indices, uvs = xatlas.parametrize(vertices.astype(np.float32), faces.astype(np.uint32))
+    except Exception as exc:  # xatlas raises plain RuntimeErrors
+        raise UserError(f"{source}: the rig has no UVs and xatlas could not unwrap it ({exc})") from None
+    if len(uvs) == 0 or not np.isfinite(uvs).all():
+        raise UserError(f"{source}: the rig has no UVs and xatlas returned no usable atlas")
+    return vmapping.astype(np.int64), indices.astype(np.int32), uvs.astype(np.float64)
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
+    """A reduced mesh by quadric edge collapse (pymeshlab)."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preservenormal=True,
+                                                preserveboundary=True, optimalplacement=False)
+    m = ms.current_mesh()
+    return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int32)
+
+
+def transfer(full: np.ndarray, reduced: np.ndarray) -> np.ndarray:
+    """For each reduced vertex, the nearest full-mesh vertex (decimation without optimal placement keeps
+    a subset of the vertices, so this is exact for them)."""
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(full).query(reduced)
+    return idx

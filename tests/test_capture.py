@@ -1,0 +1,205 @@
+"""The capture stage on the tiny synthetic preset: determinism, ground truth, export and ingest, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO, facestudio
+
+
+def _frames(artifact: Path, take: str, cam: str) -> list[Path]:
+    return sorted((artifact / "frames" / take / cam).glob("*.png"))
+
+
+def test_tiny_preset_size_and_metrics(tiny):
+    m = json.loads((tiny.artifact("capture") / "manifest.json").read_text())["metrics"]
+    assert m["cameras"] == 6
+    assert 0 < m["frames"] < 100
+    assert m["board_captures"] == 8
+    assert m["board_gt_rms_px"] < 0.3  # OpenCV's ChArUco corners against the projected ground truth
+    session = json.loads((tiny.artifact("capture") / "session.json").read_text())
+    assert sum(session["takes"].values()) == m["frames"]
+    for take, n in session["takes"].items():
+        for cam in session["cameras"]:
+            assert len(_frames(tiny.artifact("capture"), take, cam)) == n
+
+
+def test_same_seed_same_digests(tiny, tmp_path):
+    again = json.loads(facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tmp_path / "s"),
+                                  "--until", "facemodel", "--json").stdout)
+    for stage in ("capture", "facemodel"):
+        assert again["stages"][stage]["digest"] == tiny.summary["stages"][stage]["digest"], stage
+
+
+def _sample(img: np.ndarray, p: np.ndarray) -> np.ndarray:
+    x, y = int(round(p[0])), int(round(p[1]))
+    return img[y - 1:y + 2, x - 1:x + 2].reshape(-1, 3).mean(0)
+
+
+def test_ground_truth_landmarks_fall_on_the_rendered_features(tiny):
+    from stages.ground_truth import ground_truth
+
+    art = tiny.artifact("capture")
+    gt = ground_truth(art)
+    session = json.loads((art / "session.json").read_text())
+    checked = 0
+    for take, n in session["takes"].items():
+        lm = gt.take(take)["landmarks2d"]
+        for f in (0, n // 2, n - 1):
+            for ci, cam in enumerate(session["cameras"]):
+                img = cv2.imread(str(art / "frames" / take / cam / f"{f:06d}.png")).astype(float)[..., ::-1]
+                pts = lm[f, ci]
+                upper = _sample(img, (pts[51] + pts[62]) / 2)
+                lower = _sample(img, (pts[57] + pts[66]) / 2)
+                cheek = _sample(img, (pts[3] + pts[31]) / 2)
+                centre = pts[[37, 38, 40, 41]].mean(0)
+                iris = img[int(round(centre[1])), int(round(centre[0]))]
+                sclera = _sample(img, 0.6 * pts[36] + 0.4 * pts[39])
+                for lip in (upper, lower):
+                    assert lip[0] / lip[1] > 1.6, (take, f, cam, lip)  # red lips
+                assert cheek[0] / cheek[1] < 1.5, (take, f, cam, cheek)  # skin
+                assert iris.mean() < 0.75 * sclera.mean(), (take, f, cam, iris, sclera)  # iris and pupil
+                checked += 1
+    assert checked == 6 * 3 * len(session["takes"])
+
+
+def test_capture_report_shows_the_recording(tiny):
+    art = tiny.artifact("capture")
+    blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]
+    images = {b["file"] for b in blocks if b["kind"] == "image"}
+    assert images == {"contact_sheet.jpg", "mouth_labels.png", "board_captures.jpg"}
+    sheet = cv2.imread(str(art / "report" / "contact_sheet.jpg"))
+    session = json.loads((art / "session.json").read_text())
+    frames_shown = 2 * len(session["takes"])
+    assert sheet.shape[:2] == (6 * 120, frames_shown * 160)  # a row of 160 x 120 thumbnails per camera
+    from stages.ground_truth import ground_truth
+
+    labels = set()
+    for take in session["takes"]:
+        info = ground_truth(art).labels(take)
+        labels |= {info["labels"][i] for i in info["frame_labels"] if i >= 0}
+    strip = cv2.imread(str(art / "report" / "mouth_labels.png"))
+    tiles = len(labels) + 1  # every label that occurs, and the mouth at rest
+    assert strip.shape[:2] == (90 * -(-tiles // 10), 120 * min(tiles, 10))
+
+
+def test_export_recording_ingests_as_a_real_recording(tiny, tmp_path):
+    out = tmp_path / "recording"
+    facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(out))
+    spec = yaml.safe_load((out / "dataset.yaml").read_text())
+    assert spec["sources"] == {"recording": "."} and spec["params"]["capture"]["mode"] == "recording"
+    assert (out / "session.yaml").exists() and list((out / "takes").glob("*/*.mp4"))
+    assert list((out / "annotations").glob("*.eaf")) and list((out / "annotations").glob("*.TextGrid"))
+    summary = json.loads(facestudio("run", "--dataset", str(out / "dataset.yaml"), "--store", str(tmp_path / "s"),
+                                    "--until", "capture", "--json").stdout)
+    ingested = tmp_path / "s" / "capture" / summary["stages"]["capture"]["key"]
+    synthetic = tiny.artifact("capture")
+    files = lambda art: {k: v for k, v in json.loads((art / "manifest.json").read_text())["files"].items()  # noqa: E731
+                         if k.startswith(("frames/", "calib/"))}
+    assert files(ingested) == files(synthetic)
+    assert json.loads((ingested / "session.json").read_text()) == json.loads((synthetic / "session.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def exported(tiny, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("exported") / "recording"
+    facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(out))
+    return out
+
+
+def _edit_session(root: Path, **changes) -> None:
+    data = yaml.safe_load((root / "session.yaml").read_text())
+    for k, v in changes.items():
+        if v is None:
+            data.pop(k, None)
+        else:
+            data[k] = v
+    (root / "session.yaml").write_text(yaml.safe_dump(data))
+
+
+def _shorter_video(root: Path) -> None:
+    from stages.capture.recording import write_video
+
+    frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in sorted((root / "frames_src").glob("*.png"))]
+    write_video(root / "takes" / "speech01" / "eye_p000_l.mp4", frames[:-3], 25)
+
+
+BAD = {
+    "missing camera": (lambda r: (r / "takes/speech01/eye_p000_l.mp4").unlink(), "camera 'eye_p000_l' is missing"),
+    "extra camera": (lambda r: shutil.copy(r / "takes/speech01/eye_p000_l.mp4", r / "takes/speech01/spare.mp4"),
+                     "spare.mp4: camera 'spare' is not in session.yaml"),
+    "fps mismatch": (lambda r: _edit_session(r, fps=30), "25 fps, but session.yaml says 30"),
+    "resolution mismatch": (lambda r: _edit_session(r, resolution=[640, 480]), "resolution 320x240, but session.yaml says 640x480"),
+    "truncated video": (lambda r: (r / "takes/speech01/eye_p000_l.mp4").write_bytes(
+        (r / "takes/speech01/eye_p000_l.mp4").read_bytes()[:3000]), "eye_p000_l.mp4"),
+    "duplicate take id": (lambda r: _edit_session(r, takes=["speech01", "expressions01", "Speech01"]), "duplicate take id 'Speech01'"),
+    "board spec missing": (lambda r: _edit_session(r, board=None), "no board spec"),
+    "unknown board": (lambda r: _edit_session(r, board="charuco:5x7:40mm"), "board spec 'charuco:5x7:40mm'"),
+    "unequal frame counts": (_shorter_video, "must have equal frame counts"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_recording_gives_one_clear_error(exported, tiny, tmp_path, case):
+    root = tmp_path / "rec"
+    shutil.copytree(exported, root)
+    if case == "unequal frame counts":
+        shutil.copytree(tiny.artifact("capture") / "frames" / "speech01" / "eye_p000_l", root / "frames_src")
+    mutate, expected = BAD[case]
+    mutate(root)
+    if (root / "frames_src").exists():
+        shutil.rmtree(root / "frames_src")
+    proc = facestudio("run", "--dataset", str(root / "dataset.yaml"), "--store", str(tmp_path / "s"), "--until", "capture",
+                      check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert expected in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not list((tmp_path / "s").glob("capture/*/manifest.json"))
+
+
+def _angle_to_frontal(cam) -> float:
+    return float(np.degrees(np.arccos(np.clip(-cam.R[2] @ np.array([0.0, 0.0, 1.0]), -1, 1))))
+
+
+def test_dlib_sees_a_face(tiny):
+    """dlib's HOG detector finds the actor in >= 80 % of near-frontal frames; its 68-point model is near the truth."""
+    import dlib
+    import face_recognition_models
+
+    from stages.ground_truth import ground_truth
+
+    art = tiny.artifact("capture")
+    gt = ground_truth(art)
+    session = json.loads((art / "session.json").read_text())
+    detector = dlib.get_frontal_face_detector()
+    predictor = dlib.shape_predictor(face_recognition_models.pose_predictor_model_location())
+    rates, nmes = {}, []
+    for ci, cam_id in enumerate(session["cameras"]):
+        if _angle_to_frontal(gt.cameras[cam_id]) > 30:
+            continue
+        found = total = 0
+        for take, n in session["takes"].items():
+            lm = gt.take(take)["landmarks2d"][:, ci]
+            for f in range(0, n, 2):
+                rgb = cv2.cvtColor(cv2.imread(str(art / "frames" / take / cam_id / f"{f:06d}.png")), cv2.COLOR_BGR2RGB)
+                faces = detector(rgb, 1)
+                total += 1
+                if not faces:
+                    continue
+                found += 1
+                shape = predictor(rgb, max(faces, key=lambda r: r.area()))
+                pred = np.array([[p.x, p.y] for p in shape.parts()], float)
+                io = np.linalg.norm(lm[f, 36] - lm[f, 45])
+                nmes.append(np.linalg.norm(pred - lm[f], axis=1).mean() / io)
+        rates[cam_id] = found / total
+    print("dlib HOG detection rate per camera:", rates, "mean NME_io:", float(np.mean(nmes)))
+    assert len(rates) >= 4
+    assert min(rates.values()) >= 0.8, rates
+    assert float(np.mean(nmes)) <= 0.10
