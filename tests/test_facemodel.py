@@ -1,0 +1,145 @@
+"""The facemodel stage: the PCA basis, the ICT-FaceKit rig, decimation, and bad rigs."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO, facestudio, shared_dataset
+
+
+def _tiny_spec_with(tmp_path: Path, sources: dict, facemodel: dict) -> Path:
+    spec = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
+    spec["dag"] = str(REPO / "dag.yaml")
+    spec["sources"] = sources
+    spec["params"]["facemodel"] = facemodel
+    path = tmp_path / "spec.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def test_procedural_rig_model(tiny):
+    from stages.facemodel.model import FaceModel
+
+    model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
+    k, n = model.basis.shape[:2]
+    assert k == 15 and n == len(model.x0)
+    flat = model.basis.reshape(k, -1)
+    np.testing.assert_allclose(flat @ flat.T, np.eye(k), atol=1e-9)
+    assert model.explained[14] > 0.99  # 16 targets: 15 components leave one target's worth
+    u0, v0, u1, v1 = model.roi
+    mouth = model.uvs[model.landmarks[48:68]]
+    assert (mouth[:, 0] > u0).all() and (mouth[:, 0] < u1).all() and (mouth[:, 1] > v0).all() and (mouth[:, 1] < v1).all()
+    eyes = model.uvs[model.landmarks[36:48]]
+    assert (eyes[:, 1] > v1).all()  # the ROI is the lower face
+    manifest = json.loads((tiny.artifact("facemodel") / "manifest.json").read_text())
+    assert manifest["metrics"]["explained_variance"] == pytest.approx(model.explained[14])
+    assert set(manifest["inputs"]) == {"capture"}
+
+
+def _ict_landmarks(root: Path) -> list[int]:
+    readme = (root / "README.upstream.md").read_text()
+    block = re.search(r"Multi-PIE 68 point facial landmarks indices:\s*\n\s*\n\s*([\d, ]+)", readme).group(1)
+    return [int(x) for x in block.split(",")]
+
+
+def test_ict_facekit_rig_through_the_stage(tiny, tmp_path):
+    ict = shared_dataset("ict-facekit")
+    spec = _tiny_spec_with(tmp_path, {"rig": str(ict / "FaceXModel")}, {
+        "rig_neutral": "generic_neutral_mesh.obj", "rig_targets": "*.obj", "rig_scale": 0.01,
+        "rig_landmarks": _ict_landmarks(ict)})
+    summary = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(tiny.store), "--until", "facemodel",
+                                    "--json").stdout)
+    assert summary["stages"]["capture"]["state"] == "cached"  # the rig source is not capture's business
+    metrics = json.loads((tiny.store / "facemodel" / summary["stages"]["facemodel"]["key"] / "manifest.json").read_text())["metrics"]
+    print("ICT-FaceKit: 15 components explain", metrics["explained_variance"])
+    assert metrics["targets"] == 57 and metrics["vertices"] == 26719
+    assert metrics["explained_variance"] >= 0.90
+
+
+def test_decimated_mesh_carries_the_basis(tiny):
+    from stages.facemodel.model import FaceModel, decimate, transfer
+
+    model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
+    verts, faces = decimate(model.x0, model.faces, 6000)
+    assert 5000 <= len(faces) <= 6500
+    idx = transfer(model.x0, verts)
+    np.testing.assert_allclose(model.x0[idx], verts, atol=1e-9)  # no optimal placement: a vertex subset
+
+
+def _write_rig(folder: Path, n_targets: int = 2) -> None:
+    from stages.capture.rig import write_obj
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0.5, 0.5, 0.3]], float) * 0.1
+    f = np.array([[0, 1, 4], [1, 3, 4], [3, 2, 4], [2, 0, 4]])
+    (folder / "targets").mkdir(parents=True)
+    write_obj(folder / "neutral.obj", v, f)
+    for i in range(n_targets):
+        moved = v.copy()
+        moved[4, 2] += 0.01 * (i + 1)
+        moved[i, 0] += 0.005
+        write_obj(folder / "targets" / f"t{i}.obj", moved, f)
+    (folder / "landmarks.json").write_text(json.dumps({"landmarks": [i % 5 for i in range(68)]}))
+
+
+def test_rig_without_uvs_is_unwrapped_by_xatlas(tmp_path):
+    from stages.capture.rig import load_rig
+    from stages.facemodel.model import atlas
+
+    _write_rig(tmp_path / "rig")
+    rig = load_rig(tmp_path / "rig")
+    assert rig.uvs is None
+    vmap, faces, uvs = atlas(rig.vertices, rig.faces, tmp_path / "rig" / "neutral.obj")
+    assert len(faces) == 4 and (uvs >= 0).all() and (uvs <= 1).all()
+    np.testing.assert_array_equal(rig.faces.shape, faces.shape)
+    assert set(vmap) == set(range(5))
+
+
+def test_xatlas_failure_is_a_clear_error(tmp_path, monkeypatch):
+    import xatlas
+
+    from pipeline.errors import UserError
+    from stages.facemodel.model import atlas
+
+    def broken(*_):
+        raise RuntimeError("no charts")
+
+    monkeypatch.setattr(xatlas, "parametrize", broken)
+    with pytest.raises(UserError, match=r"neutral.obj: the rig has no UVs and xatlas could not unwrap it \(no charts\)"):
+        atlas(np.zeros((3, 3)), np.array([[0, 1, 2]]), tmp_path / "neutral.obj")
+
+
+def _break_topology(rig: Path) -> None:
+    lines = (rig / "targets" / "t1.obj").read_text().splitlines()
+    (rig / "targets" / "t1.obj").write_text("\n".join(lines[:-1]) + "\n")
+
+
+def _nan_vertex(rig: Path) -> None:
+    text = (rig / "targets" / "t1.obj").read_text()
+    assert "v 0.0000000 0.0000000 0.0000000" in text
+    (rig / "targets" / "t1.obj").write_text(text.replace("v 0.0000000 0.0000000 0.0000000", "v nan 0 0", 1))
+
+
+def _landmark_out_of_range(rig: Path) -> None:
+    (rig / "landmarks.json").write_text(json.dumps({"landmarks": [7] + [0] * 67}))
+
+
+@pytest.mark.parametrize("mutate, expected", [
+    (_break_topology, "t1.obj: topology differs from neutral.obj"),
+    (_nan_vertex, "t1.obj: NaN or infinite vertex coordinates"),
+    (_landmark_out_of_range, "landmark id 7 is out of range (the mesh has 5 vertices)"),
+])
+def test_bad_rig_gives_one_clear_error(tiny, tmp_path, mutate, expected):
+    rig = tmp_path / "rig"
+    _write_rig(rig)
+    mutate(rig)
+    spec = _tiny_spec_with(tmp_path, {"rig": str(rig)}, {})
+    proc = facestudio("run", "--dataset", str(spec), "--store", str(tiny.store), "--until", "facemodel", check=False)
+    assert proc.returncode == 2, proc.stderr
+    assert expected in proc.stderr and "Traceback" not in proc.stderr
