@@ -3,8 +3,8 @@
 # `code` (shared modules whose source also enters the stage's code digest).
 sources:
   label_table: datasets/visemes.yaml
-benchmarks: [stages.capture.bench]
-commands: [stages.capture.cli]
+benchmarks: [stages.capture.bench, stages.annotations.bench]
+commands: [stages.capture.cli, stages.annotations.cli]
 stages:
   capture:
     run: stages.capture:run
@@ -47,3 +47,23 @@ stages:
     checks:
       - {check: "explained_variance >= 0.9", severity: warn}
       - {check: "components >= 15", severity: error}
+  annotations:
+    run: stages.annotations:run
+    description: >-
+      The annotators' label tracks (ELAN, TextGrid, CSV, Audacity) as labelled sequences: phonemes
+      mapped to the paper's 13 visemes and 6 expressions, frame ranges, stable sequence (style) ids.
+    inputs: [capture]
+    select:
+      capture: [session.json, "annotations/**"]
+    sources:
+      recording: {include: ["annotations/**"], optional: true}
+      label_table: {include: ["**"]}
+    params:
+      viseme_tier: phonemes
+      expression_tier: expressions
+      word_tier: words
+      alphabet: disc
+      prefer: [eaf, textgrid, csv, tsv, txt]
+    code: [stages.annotation_files, stages.labels]
+    checks:
+      - {check: "sequences > 0", severity: error}

@@ -131,6 +131,14 @@ class Catalog:
         return self.db.execute(
             "SELECT * FROM run_stages WHERE stage=? AND key=? ORDER BY run_id DESC LIMIT 1", (stage, key)).fetchone()
 
+    def previous_key(self, stage: str, dataset: str, not_key: str) -> str | None:
+        """The key this stage had in the latest run of the dataset where it had another key."""
+        row = self.db.execute(
+            "SELECT rs.key FROM run_stages rs JOIN runs r ON r.id = rs.run_id WHERE rs.stage=? AND r.dataset=? "
+            "AND rs.key IS NOT NULL AND rs.key != ? AND rs.state IN ('ran', 'cached', 'check_failed') "
+            "ORDER BY rs.run_id DESC LIMIT 1", (stage, dataset, not_key)).fetchone()
+        return row["key"] if row else None
+
     def check_results(self, run_id: int, stage: str) -> list[dict[str, Any]]:
         rows = self.db.execute("SELECT check_text AS 'check', severity, value, passed, message FROM check_results "
                                "WHERE run_id=? AND stage=? ORDER BY rowid", (run_id, stage))

@@ -132,6 +132,7 @@ class StageContext:
     report: Report | None = None
     chunks: list[ChunkResult] = field(default_factory=list)
     items: list[Item] = field(default_factory=list)
+    previous: InputArtifact | None = None  # the version this stage had in the latest run before, for diffs
 
     def __post_init__(self) -> None:
         if self.report is None:

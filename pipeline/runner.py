@@ -231,6 +231,10 @@ class Engine:
         progress = Progress(lambda d, n, t: self.observer.stage_progress(name, d, n, t))
         ctx = StageContext(stage=name, params=dict(self.dataset.params[name]), inputs=self._inputs(stage, states),
                            sources=self.sources_of(stage), out_dir=tmp, log=logger, progress=progress)
+        previous = self.catalog.previous_key(name, self.dataset.name, key)
+        earlier = self.store.manifest(name, previous) if previous else None
+        if previous and earlier:
+            ctx.previous = InputArtifact(name, previous, earlier["digest"], self.store.artifact_dir(name, previous), earlier)
         state = StageState(name, "ran", key)
         try:
             logger.info("stage %s key %s (code %s) on %s", name, key, self.code(stage), socket.gethostname())

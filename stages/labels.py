@@ -38,14 +38,16 @@ class LabelTable:
         return symbol
 
     def map_label(self, text: str, alphabet: str = "disc") -> str | None:
-        """A phoneme or expression label to its table label (`A`, `<smile>`), or None when unknown."""
+        """A phoneme, viseme or expression label to its table label (`A`, `<smile>`), or None when unknown.
+
+        Phonemes come first: DISC `S` is the phoneme of viseme `$`, not the viseme `S`.
+        """
         t = text.strip()
         bare = t[1:-1] if t.startswith("<") and t.endswith(">") else t
         if bare.lower() in self.expressions:
             return f"<{bare.lower()}>"
-        if t in self.visemes:
-            return t
-        return self.phoneme_to_viseme.get(self.to_disc(t, alphabet))
+        viseme = self.phoneme_to_viseme.get(self.to_disc(t, alphabet))
+        return viseme if viseme is not None else (t if t in self.visemes else None)
 
     def closest(self, text: str) -> str | None:
         known = list(self.phoneme_to_viseme) + list(self.visemes) + [f"<{e}>" for e in self.expressions]

@@ -94,7 +94,7 @@ def test_export_recording_ingests_as_a_real_recording(tiny, tmp_path):
     out = tmp_path / "recording"
     facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(out))
     spec = yaml.safe_load((out / "dataset.yaml").read_text())
-    assert spec["sources"] == {"recording": "."} and spec["params"]["capture"]["mode"] == "recording"
+    assert spec["sources"] == {"recording": ".", "rig": "rig"} and spec["params"]["capture"]["mode"] == "recording"
     assert (out / "session.yaml").exists() and list((out / "takes").glob("*/*.mp4"))
     assert list((out / "annotations").glob("*.eaf")) and list((out / "annotations").glob("*.TextGrid"))
     summary = json.loads(facestudio("run", "--dataset", str(out / "dataset.yaml"), "--store", str(tmp_path / "s"),

@@ -38,7 +38,7 @@ def export_recording(args: argparse.Namespace) -> int:
     spec = {"name": f"{dataset.name}-recording",
             "description": f"the synthetic recording of {dataset.name}, exported in the studio layout",
             "dag": os.path.relpath(dataset.dag.path, out.resolve()),
-            "sources": {"recording": "."},
+            "sources": {"recording": ".", "rig": "rig"},
             "params": {"capture": {"mode": "recording"}}}
     (out / "dataset.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
     print(f"wrote {out} and {out / 'dataset.yaml'}")

@@ -1,0 +1,87 @@
+"""annotations: the annotators' label tracks as labelled sequences (visemes, expressions, style ids).
+
+Reads the take annotation files from the recording's annotations/ (source `recording`), or, for a
+synthetic recording, those the capture stage wrote (`capture:annotations/**`); the take list and
+fps come from `capture:session.json`. Those files, the label table and the params are the whole
+key: frames never enter it, so an annotation fix reruns this stage and its dependents only.
+Artifact: sequences.json. The report holds the label timelines and the diff against the previous version.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.context import StageContext
+from pipeline.errors import UserError
+
+
+def _annotation_files(ctx: StageContext) -> dict[str, list[Path]]:
+    source = ctx.sources.get("recording")
+    if source is not None and source.root is not None:
+        paths = [source.path(rel) for rel in source.files]
+    else:
+        paths = sorted(p for p in ctx.inputs["capture"].file("annotations").glob("*") if p.is_file())
+    by_take: dict[str, list[Path]] = {}
+    for p in paths:
+        by_take.setdefault(p.stem, []).append(p)
+    return by_take
+
+
+def run(ctx: StageContext) -> None:
+    from stages.annotation_files import read_annotations
+    from stages.labels import load_label_table
+
+    from .importer import TierSettings, build_sequences, check_file, diff_sequences, sequence_json
+    from .report import write_report
+
+    p = ctx.params
+    table = load_label_table(ctx.sources["label_table"].path("visemes.yaml"))
+    session = json.loads(ctx.inputs["capture"].file("session.json").read_text())
+    fps, takes = float(session["fps"]), session["takes"]
+    settings = TierSettings(p["viseme_tier"], p["expression_tier"], p["word_tier"], p["alphabet"])
+    files = _annotation_files(ctx)
+    unknown = sorted(set(files) - set(takes))
+    if unknown:
+        raise UserError(f"{files[unknown[0]][0]}: no take {unknown[0]!r} in this recording (takes: {', '.join(takes)})")
+    order = [ext.lower() for ext in p["prefer"]]
+    out: dict[str, dict] = {}
+    problems = []
+    for take, frames in takes.items():
+        rank = {ext: i for i, ext in enumerate(order)}
+        candidates = sorted(files.get(take, []), key=lambda f: rank.get(f.suffix.lower().lstrip("."), len(rank)))
+        if not candidates:
+            ctx.log.warning("take %s has no annotation file", take)
+            continue
+        af = read_annotations(candidates[0])
+        if af.tier(settings.viseme_tier) is None and af.tier(settings.expression_tier) is None:
+            names = ", ".join(t.name for t in af.tiers) or "none"
+            raise UserError(f"{af.path}: no tier {settings.viseme_tier!r} or {settings.expression_tier!r} (tiers: {names}); "
+                            "name the right tiers in the annotations params viseme_tier / expression_tier")
+        found = check_file(af, table, [settings.viseme_tier, settings.expression_tier], settings.alphabet,
+                           fps=fps, duration=frames / fps)
+        problems += found
+        if found:
+            continue
+        sequences, labels = build_sequences(take, af, table, settings, fps, frames)
+        out[take] = {"file": candidates[0].name, "frames": frames, "labels": labels.tolist(),
+                     "sequences": [sequence_json(q) for q in sequences]}
+        ctx.log.info("%s: %d sequences from %s", take, len(sequences), candidates[0].name)
+    if problems:
+        listing = "\n  ".join(str(x) for x in problems[:20])
+        more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
+        raise UserError(f"{len(problems)} annotation problems:\n  {listing}{more}")
+    (ctx.out_dir / "sequences.json").write_text(json.dumps({"fps": fps, "labels": table.labels, "takes": out}, indent=1))
+    ctx.metrics.update({
+        "sequences": sum(len(t["sequences"]) for t in out.values()),
+        "labels": sum(len(q["segments"]) for t in out.values() for q in t["sequences"]),
+        "frames_labelled": int(sum(np.count_nonzero(np.asarray(t["labels"]) >= 0) for t in out.values())),
+        "takes_annotated": len(out)})
+    diff = None
+    if ctx.previous is not None:
+        before = json.loads(ctx.previous.file("sequences.json").read_text())["takes"]
+        diff = diff_sequences(before, out)
+        ctx.metrics["changes_since_previous"] = len(diff)
+    write_report(ctx, out, table.labels, fps, diff)

@@ -1,0 +1,207 @@
+"""The annotations stage: readers of real-world files, validation, ground-truth round trip, cheap reruns."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO, facestudio
+
+DATA = REPO / "tests" / "data" / "annotations"
+
+
+def _tiers(path: Path) -> dict:
+    from stages.annotation_files import read_annotations
+
+    af = read_annotations(path)
+    return {t.name: (t.kind, [(round(s.start, 4), round(s.end, 4), s.label) for s in t.segments]) for t in af.tiers}
+
+
+LONG = {"phones": ("interval", [(0.0, 0.4, "a"), (0.4, 0.6, 'say "hi"\nand go')]), "events": ("point", [(0.5, 0.5, "blink")])}
+
+
+@pytest.mark.parametrize("name, expected", [
+    ("long_crlf.TextGrid", LONG),  # CRLF, doubled quotes, a label over two lines, a point tier
+    ("bom.TextGrid", LONG),
+    ("utf16.TextGrid", LONG),
+    ("short.TextGrid", {"phones": ("interval", [(0.0, 0.5, "m"), (0.5, 1.0, "a")])}),
+    ("old_schema.eaf", {  # ELAN 2.7: an unaligned time slot, subdivision and association child tiers, a CV
+        "Phonemes": ("interval", [(0.0, 0.2, "m"), (0.2, 0.4, "a")]),
+        "Expressions": ("interval", [(0.4, 0.6, "smile")]),
+        "parts": ("interval", [(0.2, 0.3, "x"), (0.3, 0.4, "y")]),
+        "gloss": ("interval", [(0.0, 0.2, "lips closed")])}),
+    ("audacity.txt", {"audacity": ("interval", [(0.0, 0.2, "m"), (0.2, 0.4, "a")])}),  # with frequency lines
+    ("labels.csv", {"labels": ("interval", [(0.0, 0.2, "b"), (0.2, 0.4, "E")])}),
+])
+def test_readers(name, expected):
+    assert _tiers(DATA / name) == expected
+
+
+def test_label_mapping_accepts_disc_sampa_ipa():
+    from stages.labels import load_label_table
+
+    table = load_label_table(REPO / "datasets" / "visemes.yaml")
+    assert table.map_label("m") == "P" and table.map_label("z") == "S" and table.map_label("S") == "$"
+    assert table.map_label("a:", "sampa") == "A" and table.map_label("ʃ", "ipa") == "$" and table.map_label("ʊ", "ipa") == "U"
+    assert table.map_label("<Smile>") == "<smile>" and table.map_label("smile") == "<smile>"
+    assert table.map_label("hello") is None
+    assert len(table.labels) == 19 and table.label_id("<idle>") == 18
+
+
+def _write(fmt: str, folder: Path, segments: list[tuple[float, float, str]], duration: float = 2.0) -> Path:
+    """A hand-made file of one tier 'phonemes' in the given format, written without any validation."""
+    if fmt == "eaf":
+        from stages.annotation_files import Interval, write_eaf
+
+        path = folder / "take.eaf"
+        write_eaf(path, {"phonemes": [Interval(*s) for s in segments]})
+    elif fmt == "textgrid":
+        path = folder / "take.TextGrid"
+        items = "".join(f'        intervals [{i}]:\n            xmin = {a}\n            xmax = {b}\n            text = "{t}"\n'
+                        for i, (a, b, t) in enumerate(segments, 1))
+        path.write_text('File type = "ooTextFile"\nObject class = "TextGrid"\n\nxmin = 0\n'
+                        f"xmax = {duration}\ntiers? <exists>\nsize = 1\nitem []:\n    item [1]:\n"
+                        f'        class = "IntervalTier"\n        name = "phonemes"\n        xmin = 0\n        xmax = {duration}\n'
+                        f"        intervals: size = {len(segments)}\n{items}")
+    elif fmt == "csv":
+        path = folder / "phonemes.csv"
+        path.write_text("start,end,label\n" + "".join(f"{a},{b},{t}\n" for a, b, t in segments))
+    else:
+        path = folder / "phonemes.txt"
+        path.write_text("".join(f"{a}\t{b}\t{t}\n" for a, b, t in segments))
+    return path
+
+
+ERRORS = {
+    "unknown label": ([(0.0, 0.2, "m"), (0.2, 0.4, "Q2")], "unknown label 'Q2' (closest known label: 'Q')"),
+    "overlap": ([(0.0, 0.24, "m"), (0.2, 0.4, "a")], "overlaps the segment 'm' (0.000-0.240 s)"),
+    "negative duration": ([(0.0, 0.2, "m"), (0.6, 0.4, "a")], "negative duration"),
+    "empty label": ([(0.0, 0.2, "m"), (0.2, 0.4, " ")], "empty label"),
+    "outside the take": ([(0.0, 0.2, "m"), (1.8, 2.4, "a")], "lies outside the take (0 .. 2.000 s)"),
+    "fps mismatch": ([(i / 30, (i + 1) / 30, "m a t".split()[i % 3]) for i in range(1, 20, 2)],
+                     "off the 25 fps frame grid (they fit 30 fps)"),
+}
+SKIP = {("textgrid", "empty label"): "an empty TextGrid interval is a gap, not an error",
+        ("textgrid", "negative duration"): "checked below: praatio refuses such a file as unreadable",
+        ("textgrid", "overlap"): "checked below: praatio, like Praat, refuses overlapping intervals",
+        ("eaf", "negative duration"): "ELAN cannot store a segment that ends before it starts",
+        ("csv", "outside the take"): "a CSV file states no take duration (the stage checks it against the take)",
+        ("audacity", "outside the take"): "an Audacity track states no duration (the stage checks it)",
+        ("eaf", "outside the take"): "an .eaf file without media states no duration (the stage checks it)"}
+
+
+@pytest.mark.parametrize("fmt", ["eaf", "textgrid", "csv", "audacity"])
+@pytest.mark.parametrize("error", list(ERRORS))
+def test_each_validation_error_in_each_format(tmp_path, fmt, error):
+    if (fmt, error) in SKIP:
+        pytest.skip(SKIP[(fmt, error)])
+    segments, expected = ERRORS[error]
+    path = _write(fmt, tmp_path, segments)
+    proc = facestudio("import-annotations", "--tier", "phonemes", "--fps", "25", "--json", str(path), check=False)
+    assert proc.returncode == 1, proc.stderr
+    report = json.loads(proc.stdout)
+    errors = report["files"][0]["errors"]
+    assert any(expected in e and str(path) in e for e in errors), errors
+    assert any("tier 'phonemes'" in e for e in errors)
+
+
+def test_unreadable_files_are_reported_not_crashed(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    negative = _write("textgrid", tmp_path / "a", [(0.0, 0.2, "m"), (0.6, 0.4, "a")])
+    overlap = _write("textgrid", tmp_path / "b", [(0.0, 0.24, "m"), (0.2, 0.4, "a")])
+    proc = facestudio("import-annotations", "--json", str(negative), str(overlap), str(tmp_path / "missing.eaf"), check=False)
+    assert proc.returncode == 1
+    report = json.loads(proc.stdout)
+    assert report["files"][0]["errors"][0].startswith(f"{negative}: cannot read as textgrid")
+    assert "overlap" in report["files"][1]["errors"][0]
+    assert report["files"][2]["errors"] == [f"{tmp_path / 'missing.eaf'}: no such file"]
+
+
+def test_foreign_files_read_with_unmapped_labels(tmp_path):
+    proc = facestudio("import-annotations", "--json", str(DATA / "old_schema.eaf"), str(DATA / "long_crlf.TextGrid"))
+    files = json.loads(proc.stdout)["files"]
+    gloss = next(t for t in files[0]["tiers"] if t["name"] == "gloss")
+    assert gloss["segments"][0]["mapped"] is None  # a gloss is not a label: listed, not an error
+    phonemes = next(t for t in files[0]["tiers"] if t["name"] == "Phonemes")
+    assert [s["mapped"] for s in phonemes["segments"]] == ["P", "A"]
+    missing = facestudio("import-annotations", "--tier", "visemes", "--json", str(DATA / "short.TextGrid"), check=False)
+    assert "no tier 'visemes' (tiers: phones)" in json.loads(missing.stdout)["files"][0]["errors"][0]
+
+
+def test_synthetic_annotations_round_trip_to_ground_truth(tiny, tmp_path):
+    from stages.annotation_files import read_annotations
+    from stages.annotations.importer import TierSettings, build_sequences
+    from stages.ground_truth import ground_truth
+    from stages.labels import load_label_table
+
+    summary = json.loads(facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--until",
+                                    "annotations", "--json").stdout)
+    art = tiny.store / "annotations" / summary["stages"]["annotations"]["key"]
+    imported = json.loads((art / "sequences.json").read_text())["takes"]
+    capture = tiny.artifact("capture")
+    gt = ground_truth(capture)
+    table = load_label_table(REPO / "datasets" / "visemes.yaml")
+    session = json.loads((capture / "session.json").read_text())
+    for take, frames in session["takes"].items():
+        truth = gt.labels(take)
+        assert imported[take]["labels"] == truth["frame_labels"]
+        assert [q["start"] for q in imported[take]["sequences"]] == [q["start"] for q in truth["sequences"]]
+        for ext in ("eaf", "TextGrid"):
+            _, labels = build_sequences(take, read_annotations(capture / "annotations" / f"{take}.{ext}"), table,
+                                        TierSettings(), session["fps"], frames)
+            assert labels.tolist() == truth["frame_labels"], ext
+
+
+def _status(spec: Path, store: Path) -> dict:
+    out = json.loads(facestudio("status", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    return {k: v["state"] for k, v in out["stages"].items()}
+
+
+def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
+    rec = tmp_path / "recording"
+    facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
+    spec, store = rec / "dataset.yaml", tmp_path / "store"
+    first = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    assert first["ok"]
+    eaf = rec / "annotations" / "speech01.eaf"
+    text = eaf.read_text()
+    first_label = text.split("<ANNOTATION_VALUE>")[1].split("<")[0]
+    fixed = "a" if first_label != "a" else "E"
+    eaf.write_text(text.replace(f"<ANNOTATION_VALUE>{first_label}<", f"<ANNOTATION_VALUE>{fixed}<", 1))
+    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "stale"}
+    second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"annotations"}
+    art = store / "annotations" / second["stages"]["annotations"]["key"]
+    manifest = json.loads((art / "manifest.json").read_text())
+    assert manifest["metrics"]["changes_since_previous"] == 1
+    rows = json.loads((art / "report" / "report.json").read_text())["blocks"]
+    change = next(b for b in rows if b.get("title", "").startswith("changes since"))["rows"][0]
+    assert change["take"] == "speech01" and change["change"] == "relabelled"
+    eaf.write_text(eaf.read_text().replace("<TIME_ORDER>", "<!-- checked by QA -->\n    <TIME_ORDER>", 1))
+    third = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    assert third["stages"]["annotations"]["state"] == "ran"
+    assert third["stages"]["annotations"]["digest"] == second["stages"]["annotations"]["digest"]
+    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "cached"}
+
+
+def test_annotation_problems_in_a_run_name_the_file(tiny, tmp_path):
+    rec = tmp_path / "recording"
+    facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
+    (rec / "annotations" / "speech01.eaf").unlink()
+    tg = rec / "annotations" / "speech01.TextGrid"
+    lines = tg.read_text().split("\n")
+    label_line = next(i for i, ln in enumerate(lines) if ln.strip().startswith("text = ") and ln.strip() != 'text = ""')
+    lines[label_line] = lines[label_line].split("=")[0] + '= "Qx"'
+    tg.write_text("\n".join(lines))
+    shutil.copy(tg, rec / "annotations" / "nosuchtake.csv")
+    proc = facestudio("run", "--dataset", str(rec / "dataset.yaml"), "--store", str(tmp_path / "s"), check=False)
+    assert proc.returncode == 2
+    assert "nosuchtake.csv: no take 'nosuchtake'" in proc.stderr
+    (rec / "annotations" / "nosuchtake.csv").unlink()
+    proc = facestudio("run", "--dataset", str(rec / "dataset.yaml"), "--store", str(tmp_path / "s"), check=False)
+    assert proc.returncode == 2
+    assert "speech01.TextGrid: tier 'phonemes' at" in proc.stderr and "unknown label 'Qx'" in proc.stderr
