@@ -4,7 +4,7 @@
 sources:
   label_table: datasets/visemes.yaml
 benchmarks: [stages.capture.bench, stages.annotations.bench]
-commands: [stages.capture.cli, stages.annotations.cli]
+commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli]
 stages:
   capture:
     run: stages.capture:run
@@ -19,7 +19,7 @@ stages:
       seed: 0
       decode_workers: 2
       synthetic: {}
-    code: [stages.labels, stages.annotation_files, stages.ground_truth, calibration.boards]
+    code: [stages.labels, stages.annotation_files, stages.ground_truth, calibration.boards, calibration.camera]
     checks:
       - {check: "cameras >= 2", severity: error}
       - {check: "frames > 0", severity: error}
@@ -67,3 +67,26 @@ stages:
     code: [stages.annotation_files, stages.labels]
     checks:
       - {check: "sequences > 0", severity: error}
+  calibrate:
+    run: stages.calibrate:run
+    description: >-
+      Board detection (ChArUco or chessboard, sub-pixel), intrinsics per camera (OpenCV, 8 coefficients by
+      default, outlier rejection), joint rig extrinsics (spanning tree + one least-squares over all cameras
+      and board poses), mrcal on the same detections for comparison, exports (OpenCV YAML, COLMAP, mrcal).
+    inputs: [capture]
+    select:
+      capture: [session.json, "calib/**", "ground_truth/cameras.json", "ground_truth/board_poses.json"]
+    params:
+      backend: opencv
+      coefficients: 8
+      outlier_sigma: 4.0
+      refine_intrinsics: true
+      min_views: 4
+      compare_mrcal: true
+      cross_validate: true
+    code: [calibration]
+    checks:
+      - {check: "rms_px < 0.5", severity: error}
+      - {check: "focal_err_pct < 0.2", severity: warn, optional: true}
+      - {check: "rot_err_deg < 0.05", severity: warn, optional: true}
+      - {check: "trans_err_mm < 0.5", severity: warn, optional: true}

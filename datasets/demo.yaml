@@ -20,4 +20,6 @@ params:
         speech_takes: 4
         words_per_take: 6
         expression_takes: [[smile, sad, disgust], [blowcheeks, openmouth, smile]]
-      board_captures: 15
+      board_captures: 20
+  calibrate:
+    coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable

@@ -18,4 +18,6 @@ params:
         words_per_take: 3
         expression_takes: [[smile]]
         rest_frames: [3, 6]
-      board_captures: 8
+      board_captures: 12
+  calibrate:
+    coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.capture.studio import Camera
+from calibration.camera import Camera
 
 
 class GroundTruth:

@@ -7,10 +7,10 @@ pixel centres at integer coordinates, metres.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from pydantic import BaseModel, ConfigDict
+
+from calibration.camera import Camera
 
 
 class RingSpec(BaseModel):
@@ -33,41 +33,6 @@ class RigSpec(BaseModel):
     k2_range: tuple[float, float] = (-0.05, 0.12)
     tangential: float = 0.0015
     gain_jitter: float = 0.05
-
-
-@dataclass
-class Camera:
-    id: str
-    width: int
-    height: int
-    K: np.ndarray
-    dist: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    gain: np.ndarray
-
-    @property
-    def centre(self) -> np.ndarray:
-        return -self.R.T @ self.t
-
-    def to_json(self) -> dict:
-        return {"id": self.id, "width": self.width, "height": self.height, "model": "opencv5",
-                "K": self.K.tolist(), "dist": self.dist.tolist(), "R": self.R.tolist(), "t": self.t.tolist(),
-                "gain": self.gain.tolist()}
-
-    @classmethod
-    def from_json(cls, d: dict) -> "Camera":
-        return cls(d["id"], int(d["width"]), int(d["height"]), np.array(d["K"], float), np.array(d["dist"], float),
-                   np.array(d["R"], float), np.array(d["t"], float), np.array(d.get("gain", [1, 1, 1]), float))
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """World points (N, 3) to distorted pixels (N, 2)."""
-        import cv2
-
-        rvec, _ = cv2.Rodrigues(self.R)
-        px, _ = cv2.projectPoints(points.reshape(-1, 1, 3).astype(np.float64), rvec, self.t.astype(np.float64),
-                                  self.K, self.dist)
-        return px.reshape(-1, 2)
 
 
 def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> tuple[np.ndarray, np.ndarray]:

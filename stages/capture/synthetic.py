@@ -43,12 +43,13 @@ class SyntheticSpec(BaseModel):
     texture_size: int = 1024
 
 
-def board_poses(n: int, tilt_deg: float, rng: np.random.Generator, board: BoardSpec) -> list[np.ndarray]:
-    """Board-to-world 4x4 poses near where the actor sits, facing the cameras with varied tilt."""
+def board_poses(n: int, tilt_deg: float, rng: np.random.Generator, board: BoardSpec, spread: float = 0.10) -> list[np.ndarray]:
+    """Board-to-world 4x4 poses around where the actor sits, facing the cameras with varied tilt, spread
+    so that the corners reach every part of the images (principal point and distortion need that)."""
     poses = []
     w, h = board.size
     for _ in range(n):
-        centre = np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.05, 0.05), rng.uniform(-0.02, 0.12)])
+        centre = np.array([rng.uniform(-spread, spread), rng.uniform(-spread, spread), rng.uniform(-0.05, 0.15)])
         facing = np.array([np.sin(np.radians(rng.uniform(-30, 30))), np.sin(np.radians(rng.uniform(-15, 15))), 1.0])
         R_face, _ = look_at(centre + facing, centre)  # camera-like frame looking back at the board
         tilt = np.radians(rng.uniform(-tilt_deg, tilt_deg, 2))

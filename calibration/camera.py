@@ -1,0 +1,91 @@
+"""Camera models: pinhole + OpenCV distortion (5, 8, 12 or 14 coefficients). The one place where
+projection, unprojection, undistortion and their Jacobians live.
+
+Conventions: OpenCV cameras (x right, y down, z forward), world-to-camera R, t, metres, pixel centres
+at integer coordinates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+MODELS = {5: "opencv5", 8: "opencv8", 12: "opencv12", 14: "opencv14"}
+
+
+@dataclass
+class Camera:
+    id: str
+    width: int
+    height: int
+    K: np.ndarray
+    dist: np.ndarray
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    t: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    gain: np.ndarray = field(default_factory=lambda: np.ones(3))
+    rms_px: float | None = None
+
+    @property
+    def model(self) -> str:
+        return MODELS.get(len(self.dist), f"opencv{len(self.dist)}")
+
+    @property
+    def centre(self) -> np.ndarray:
+        return -self.R.T @ self.t
+
+    @property
+    def rvec(self) -> np.ndarray:
+        return cv2.Rodrigues(self.R)[0].ravel()
+
+    def to_json(self) -> dict:
+        out = {"id": self.id, "width": self.width, "height": self.height, "model": self.model,
+               "K": self.K.tolist(), "dist": self.dist.tolist(), "R": self.R.tolist(), "t": self.t.tolist(),
+               "gain": self.gain.tolist()}
+        if self.rms_px is not None:
+            out["rms_px"] = self.rms_px
+        return out
+
+    @classmethod
+    def from_json(cls, d: dict) -> "Camera":
+        return cls(d["id"], int(d["width"]), int(d["height"]), np.array(d["K"], float), np.array(d["dist"], float),
+                   np.array(d["R"], float), np.array(d["t"], float), np.array(d.get("gain", [1, 1, 1]), float),
+                   d.get("rms_px"))
+
+    def project(self, points: np.ndarray, jacobian: bool = False):
+        """World points (N, 3) to distorted pixels (N, 2); with jacobian, also d(pixels)/d(points) (N, 2, 3)."""
+        pts = points.reshape(-1, 1, 3).astype(np.float64)
+        px, _ = cv2.projectPoints(pts, self.rvec, self.t.astype(np.float64), self.K, self.dist)
+        px = px.reshape(-1, 2)
+        if not jacobian:
+            return px
+        cam = points.reshape(-1, 3) @ self.R.T + self.t
+        J_cam = self._jacobian_camera(cam)
+        return px, J_cam @ self.R
+
+    def _jacobian_camera(self, cam: np.ndarray, eps: float = 1e-7) -> np.ndarray:
+        """d(pixel)/d(camera-frame point), by central differences of the full distortion model."""
+        J = np.zeros((len(cam), 2, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = eps
+            hi = cv2.projectPoints((cam + d).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)[0].reshape(-1, 2)
+            lo = cv2.projectPoints((cam - d).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)[0].reshape(-1, 2)
+            J[:, :, k] = (hi - lo) / (2 * eps)
+        return J
+
+    def unproject(self, pixels: np.ndarray) -> np.ndarray:
+        """Distorted pixels (N, 2) to unit viewing rays in the camera frame (N, 3)."""
+        norm = self.undistort_points(pixels)
+        rays = np.hstack([norm, np.ones((len(norm), 1))])
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def undistort_points(self, pixels: np.ndarray) -> np.ndarray:
+        """Distorted pixels (N, 2) to normalised image coordinates (N, 2) of the pinhole model."""
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        return cv2.undistortPoints(pixels.reshape(-1, 1, 2).astype(np.float64), self.K, self.dist, None, None, None,
+                                   criteria).reshape(-1, 2)
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray:
+        return cv2.undistort(image, self.K, self.dist)

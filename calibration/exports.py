@@ -1,0 +1,133 @@
+"""Calibrated rigs in the project's schema (cameras.json) and in OpenCV YAML, COLMAP text and mrcal
+.cameramodel, each with a reader so that every export round-trips (same projections)."""
+
+from __future__ import annotations
+
+import ast
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import Camera
+
+MRCAL_MODELS = {5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}
+
+
+def write_cameras_json(path: Path, cameras: list[Camera], extra: dict | None = None) -> None:
+    path.write_text(json.dumps({"units": "m", "convention": "opencv, world-to-camera R t, pixel centres at integers",
+                                "cameras": [c.to_json() for c in cameras], **(extra or {})}, indent=1))
+
+
+def read_cameras_json(path: Path) -> list[Camera]:
+    return [Camera.from_json(c) for c in json.loads(path.read_text())["cameras"]]
+
+
+def write_opencv_yaml(path: Path, cameras: list[Camera]) -> None:
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    fs.write("camera_ids", "\n".join(c.id for c in cameras))
+    for c in cameras:
+        fs.startWriteStruct(c.id, cv2.FileNode_MAP)
+        fs.write("image_width", c.width)
+        fs.write("image_height", c.height)
+        fs.write("camera_matrix", c.K)
+        fs.write("distortion_coefficients", c.dist.reshape(1, -1))
+        fs.write("R", c.R)
+        fs.write("t", c.t.reshape(3, 1))
+        fs.endWriteStruct()
+    fs.release()
+
+
+def read_opencv_yaml(path: Path) -> list[Camera]:
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    ids = fs.getNode("camera_ids").string().split("\n")
+    out = []
+    for cid in ids:
+        n = fs.getNode(cid)
+        out.append(Camera(cid, int(n.getNode("image_width").real()), int(n.getNode("image_height").real()),
+                          n.getNode("camera_matrix").mat(), n.getNode("distortion_coefficients").mat().ravel(),
+                          n.getNode("R").mat(), n.getNode("t").mat().ravel()))
+    fs.release()
+    return out
+
+
+def _quaternion(R: np.ndarray) -> np.ndarray:
+    """Hamilton quaternion (w, x, y, z) of a rotation matrix."""
+    w = np.sqrt(max(0.0, 1 + np.trace(R))) / 2
+    x = np.copysign(np.sqrt(max(0.0, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2, R[2, 1] - R[1, 2])
+    y = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] + R[1, 1] - R[2, 2])) / 2, R[0, 2] - R[2, 0])
+    z = np.copysign(np.sqrt(max(0.0, 1 - R[0, 0] - R[1, 1] + R[2, 2])) / 2, R[1, 0] - R[0, 1])
+    q = np.array([w, x, y, z])
+    return q / np.linalg.norm(q)
+
+
+def _rotation(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def write_colmap(folder: Path, cameras: list[Camera]) -> None:
+    """A COLMAP sparse model (text): FULL_OPENCV cameras, one image per camera, no points.
+
+    COLMAP's pixel convention puts pixel centres at +0.5, so principal points shift by 0.5.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    cams, imgs = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"], ["# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# POINTS2D"]
+    for i, c in enumerate(cameras, start=1):
+        d = np.zeros(8)
+        d[:min(8, len(c.dist))] = c.dist[:8]
+        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        params = [c.K[0, 0], c.K[1, 1], c.K[0, 2] + 0.5, c.K[1, 2] + 0.5, k1, k2, p1, p2, k3, k4, k5, k6]
+        cams.append(f"{i} FULL_OPENCV {c.width} {c.height} " + " ".join(f"{v:.12g}" for v in params))
+        q = _quaternion(c.R)
+        imgs.append(f"{i} " + " ".join(f"{v:.12g}" for v in (*q, *c.t)) + f" {i} {c.id}.png")
+        imgs.append("")
+    (folder / "cameras.txt").write_text("\n".join(cams) + "\n")
+    (folder / "images.txt").write_text("\n".join(imgs) + "\n")
+    (folder / "points3D.txt").write_text("# 3D point list: POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
+
+
+def read_colmap(folder: Path) -> list[Camera]:
+    cams = {}
+    for line in (folder / "cameras.txt").read_text().splitlines():
+        if line.startswith("#") or not line.strip():
+            continue
+        f = line.split()
+        p = [float(v) for v in f[4:]]
+        K = np.array([[p[0], 0, p[2] - 0.5], [0, p[1], p[3] - 0.5], [0, 0, 1]])
+        cams[f[0]] = (int(f[2]), int(f[3]), K, np.array(p[4:]))
+    out = []
+    lines = [ln for ln in (folder / "images.txt").read_text().splitlines() if not ln.startswith("#")]
+    for line in lines[::2]:
+        f = line.split()
+        w, h, K, dist = cams[f[8]]
+        out.append(Camera(Path(f[9]).stem, w, h, K, dist, _rotation(np.array(f[1:5], float)), np.array(f[5:8], float)))
+    return out
+
+
+def write_cameramodel(path: Path, camera: Camera) -> None:
+    """mrcal's .cameramodel: a Python literal; extrinsics are rt_cam_ref (rvec, t), world-to-camera."""
+    n = len(camera.dist)
+    lensmodel = MRCAL_MODELS.get(n, "LENSMODEL_OPENCV8")
+    dist = np.zeros(int(lensmodel.rsplit("OPENCV", 1)[1]))
+    dist[:min(n, len(dist))] = camera.dist[:len(dist)]
+    intrinsics = [camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2], *dist]
+    path.write_text("# generated by facestudio\n{\n"
+                    f"    'lensmodel':  '{lensmodel}',\n"
+                    f"    'intrinsics': [ {', '.join(f'{v:.15g}' for v in intrinsics)} ],\n"
+                    f"    'extrinsics': [ {', '.join(f'{v:.15g}' for v in (*camera.rvec, *camera.t))} ],\n"
+                    f"    'imagersize': [ {camera.width}, {camera.height} ],\n}}\n")
+
+
+def read_cameramodel(path: Path, camera_id: str | None = None) -> Camera:
+    text = "\n".join(ln for ln in path.read_text().splitlines() if not ln.lstrip().startswith("#"))
+    d = ast.literal_eval(text)
+    fx, fy, cx, cy, *dist = d["intrinsics"]
+    ext = np.array(d.get("extrinsics", [0, 0, 0, 0, 0, 0]), float)
+    R = cv2.Rodrigues(ext[:3].reshape(3, 1))[0]
+    w, h = d["imagersize"]
+    return Camera(camera_id or path.stem, int(w), int(h), np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
+                  np.array(dist, float), R, ext[3:])

@@ -1,0 +1,114 @@
+"""Intrinsic calibration of one camera from board detections: OpenCV's calibrateCamera with outlier
+rejection (views, then points), per-view and per-point residuals kept for the report."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from pipeline.errors import UserError
+
+from .boards import BoardSpec, Detection
+from .camera import Camera
+
+# Coefficients of the OpenCV model: 3 = k1 p1 p2, 4 = k1 k2 p1 p2 (the rest fixed at 0, for narrow lenses
+# whose higher terms are not observable and only overfit), 5 = + k3, 8 = rational, 12 = + thin prism, 14 = + tilt.
+FLAGS = {3: cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3, 4: cv2.CALIB_FIX_K3, 5: 0, 8: cv2.CALIB_RATIONAL_MODEL, 12: cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL,
+         14: cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL}
+MIN_CORNERS = 6
+
+
+@dataclass
+class View:
+    """One image's detections: `name` identifies the capture (the same name = the same instant)."""
+
+    name: str
+    detection: Detection
+
+
+@dataclass
+class IntrinsicResult:
+    camera: Camera
+    views: list[str]  # the views used, after outlier rejection
+    rvecs: list[np.ndarray]  # board-to-camera, per used view
+    tvecs: list[np.ndarray]
+    residuals: dict[str, np.ndarray]  # view -> (N, 2) observed - projected, inliers only
+    rejected_views: list[str]
+    rejected_points: int
+
+    @property
+    def rms(self) -> float:
+        r = np.concatenate(list(self.residuals.values()))
+        return float(np.sqrt((r**2).sum(1).mean()))
+
+    @property
+    def worst(self) -> float:
+        return float(max(np.linalg.norm(r, axis=1).max() for r in self.residuals.values()))
+
+
+def check_not_degenerate(camera_id: str, views: list[View], board: BoardSpec) -> None:
+    """All views fronto-parallel (homographies close to similarities) leave focal length unobservable."""
+    obj = board.object_points()
+    tilts = []
+    for v in views:
+        H, _ = cv2.findHomography(obj[v.detection.ids, :2], v.detection.corners)
+        if H is None:
+            continue
+        H = H / H[2, 2]
+        tilts.append(np.linalg.norm(H[2, :2]) * max(board.size))
+    if tilts and max(tilts) < 0.02:
+        raise UserError(f"camera {camera_id}: every board view is fronto-parallel (largest perspective tilt {max(tilts):.3f}): "
+                        "the focal length cannot be recovered; record captures with the board tilted 30-45 degrees")
+
+
+def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View], board: BoardSpec,
+                         coefficients: int = 8, min_views: int = 4, outlier_sigma: float = 4.0) -> IntrinsicResult:
+    usable = [v for v in views if len(v.detection) >= MIN_CORNERS]
+    if len(usable) < min_views:
+        raise UserError(f"camera {camera_id}: only {len(usable)} usable board captures (need {min_views}, each with "
+                        f">= {MIN_CORNERS} corners); record more captures with the board filling different parts of the image")
+    check_not_degenerate(camera_id, usable, board)
+    obj_all = board.object_points().astype(np.float32)
+    masks = {v.name: np.ones(len(v.detection), bool) for v in usable}
+    rejected_views: list[str] = []
+    for _ in range(3):
+        active = [v for v in usable if v.name not in rejected_views]
+        objs = [obj_all[v.detection.ids[masks[v.name]]] for v in active]
+        imgs = [v.detection.corners[masks[v.name]].astype(np.float32) for v in active]
+        w, h = size
+        K0 = np.array([[max(w, h), 0, (w - 1) / 2], [0, max(w, h), (h - 1) / 2], [0, 0, 1]], float)
+        flags = FLAGS[coefficients]
+        if board.kind == "charuco" or coefficients > 5:
+            flags |= cv2.CALIB_USE_INTRINSIC_GUESS
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+        n_dist = max(coefficients, 5)
+        _, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, size, K0, np.zeros(n_dist), flags=flags,
+                                                       criteria=criteria)
+        dist = dist.ravel()[:n_dist]
+        residuals = {}
+        for v, o, im, r, t in zip(active, objs, imgs, rvecs, tvecs):
+            proj = cv2.projectPoints(o.astype(np.float64), r, t, K, dist)[0].reshape(-1, 2)
+            residuals[v.name] = im.astype(np.float64) - proj
+        all_r = np.concatenate([np.linalg.norm(r, axis=1) for r in residuals.values()])
+        sigma = 1.4826 * np.median(all_r) + 1e-9
+        changed = False
+        if outlier_sigma <= 0:
+            break
+        for v in active:
+            err = np.linalg.norm(residuals[v.name], axis=1)
+            idx = np.nonzero(masks[v.name])[0]
+            bad = err > outlier_sigma * sigma + 0.1
+            if bad.any():
+                masks[v.name][idx[bad]] = False
+                changed = True
+            if masks[v.name].sum() < MIN_CORNERS and v.name not in rejected_views:
+                rejected_views.append(v.name)
+        if not changed:
+            break
+    camera = Camera(camera_id, size[0], size[1], K, dist)
+    result = IntrinsicResult(camera, [v.name for v in active], [r.ravel() for r in rvecs], [t.ravel() for t in tvecs],
+                             residuals, rejected_views, int(sum((~m).sum() for m in masks.values())))
+    camera.rms_px = result.rms
+    return result

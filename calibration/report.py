@@ -1,0 +1,98 @@
+"""Calibration figures: residual vectors over the image, corner coverage, the rig in 3-D, and the
+cross-validation difference between two halves of the captures."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.context import Report
+
+from .pipeline import Calibration
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _grid(n: int) -> tuple[int, int]:
+    cols = min(n, 4)
+    return -(-n // cols), cols
+
+
+def write_figures(report: Report, cal: Calibration, crossval: dict[str, np.ndarray]) -> None:
+    plt = _plt()
+    cams = list(cal.intrinsics)
+    rows, cols = _grid(len(cams))
+    residuals = {c: {} for c in cams}
+    if cal.rig is not None:
+        for (c, v), r in cal.rig.residuals.items():
+            residuals[c][v] = r
+    else:
+        residuals = {c: res.residuals for c, res in cal.intrinsics.items()}
+    corners = {c: {v.name: v.detection for v in cal.views[c]} for c in cams}
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
+    for ax, c in zip(axes.ravel(), cams):
+        w, h = cal.size[c]
+        for v, r in residuals[c].items():
+            det = corners[c][v]
+            pts = det.corners[: len(r)] if len(det.corners) >= len(r) else det.corners
+            ax.quiver(pts[:, 0], pts[:, 1], r[: len(pts), 0], r[: len(pts), 1], angles="xy", scale_units="xy", scale=0.01,
+                      width=0.003, color="tab:red")
+        ax.set_xlim(0, w)
+        ax.set_ylim(h, 0)
+        ax.set_title(f"{c}: residuals x100", fontsize=8)
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=6)
+    for ax in axes.ravel()[len(cams):]:
+        ax.axis("off")
+    fig.tight_layout()
+    report.image("residuals.png", fig, "Reprojection residuals (observed minus projected), magnified 100 times, per camera.")
+    plt.close(fig)
+
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
+    for ax, c in zip(axes.ravel(), cams):
+        w, h = cal.size[c]
+        pts = np.concatenate([v.detection.corners for v in cal.views[c]] or [np.zeros((0, 2))])
+        hist, _, _ = np.histogram2d(pts[:, 1], pts[:, 0], bins=(12, 16), range=((0, h), (0, w)))
+        ax.imshow(hist, extent=(0, w, h, 0), cmap="viridis")
+        ax.set_title(f"{c}: corner coverage ({len(pts)})", fontsize=8)
+        ax.tick_params(labelsize=6)
+    for ax in axes.ravel()[len(cams):]:
+        ax.axis("off")
+    fig.tight_layout()
+    report.image("coverage.png", fig, "Where the board corners fell in each image: empty regions leave the distortion unconstrained.")
+    plt.close(fig)
+
+    if cal.rig is not None:
+        fig = plt.figure(figsize=(6, 5))
+        ax = fig.add_subplot(projection="3d")
+        for cam in cal.rig.cameras:
+            c = cam.centre
+            ax.scatter(*c, color="tab:blue", s=12)
+            z = cam.R[2] * 0.08
+            ax.plot([c[0], c[0] + z[0]], [c[1], c[1] + z[1]], [c[2], c[2] + z[2]], color="tab:blue")
+            ax.text(*c, cam.id, fontsize=6)
+        for T in cal.rig.board_poses.values():
+            ax.scatter(*T[:3, 3], color="tab:orange", s=6)
+        ax.set_title("rig: cameras (blue, optical axes) and board poses (orange)", fontsize=8)
+        report.image("rig.png", fig, "The calibrated rig in the first camera's frame, metres.")
+        plt.close(fig)
+
+    if crossval:
+        shown = list(crossval)[:4]
+        fig, axes = plt.subplots(1, len(shown), figsize=(3.6 * len(shown), 2.9), squeeze=False)
+        for ax, c in zip(axes[0], shown):
+            w, h = cal.size[c]
+            im = ax.imshow(crossval[c], extent=(0, w, h, 0), cmap="magma", vmin=0)
+            ax.set_title(f"{c}: max {crossval[c].max():.2f} px", fontsize=8)
+            fig.colorbar(im, ax=ax, fraction=0.04)
+            ax.tick_params(labelsize=6)
+        fig.tight_layout()
+        report.image("crossvalidation.png", fig, "Cross-validation: how far the intrinsics from two disjoint halves of the "
+                                                  "captures disagree over the image (pixels).")
+        plt.close(fig)

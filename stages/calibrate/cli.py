@@ -1,0 +1,106 @@
+"""`facestudio calibrate-images`: one camera (or a stereo pair) from a folder of board photos."""
+
+from __future__ import annotations
+
+import argparse
+import html
+import json
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from pipeline.errors import UserError
+
+
+def _capture_names(paths: list[Path]) -> dict[str, Path]:
+    """Capture names from file names: the digits in them (left03.jpg and right03.jpg are capture 03)."""
+    import re
+
+    out = {}
+    for p in paths:
+        digits = "".join(re.findall(r"\d+", p.stem)) or p.stem
+        if digits in out:
+            raise UserError(f"{p}: same capture number as {out[digits]}")
+        out[digits] = p
+    return out
+
+
+def calibrate_images(args: argparse.Namespace) -> int:
+    from calibration.boards import parse_board
+    from calibration.exports import write_cameramodel, write_cameras_json, write_colmap, write_opencv_yaml
+    from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
+    from calibration.report import write_figures
+    from pipeline.context import Report
+
+    board = parse_board(args.board)
+    if args.pair:
+        if not args.right:
+            raise UserError("--pair needs --right RIGHT... as well")
+        cams = [CameraImages("left", _capture_names([Path(p) for p in args.pair])),
+                CameraImages("right", _capture_names([Path(p) for p in args.right]))]
+    else:
+        if not args.images:
+            raise UserError("no images given")
+        cams = [CameraImages("camera", _capture_names([Path(p) for p in args.images]))]
+    for cam in cams:
+        for path in cam.images.values():
+            if not path.is_file():
+                raise UserError(f"{path}: no such image")
+    views, sizes, failed = detect_all(cams, board)
+    cal = calibrate(views, sizes, board, args.coefficients, args.outlier_sigma, joint=len(cams) > 1,
+                    refine_intrinsics=False, min_views=args.min_views)
+    cameras = cal.cameras
+    summary = {"board": board.text, "coefficients": args.coefficients,
+               "cameras": {c.id: {"fx": c.K[0, 0], "fy": c.K[1, 1], "cx": c.K[0, 2], "cy": c.K[1, 2],
+                                  "dist": c.dist.tolist(), "rms_px": cal.intrinsics[c.id].rms,
+                                  "worst_px": cal.intrinsics[c.id].worst, "views": len(cal.intrinsics[c.id].views),
+                                  "no_corners": failed[c.id]} for c in cameras}}
+    if cal.rig is not None:
+        summary["stereo"] = {"rms_px": cal.rig.rms, "t_right_from_left": cameras[1].t.tolist(),
+                             "baseline": float(np.linalg.norm(cameras[1].t)),
+                             "rotation_deg": float(np.degrees(np.linalg.norm(cameras[1].rvec)))}
+    if args.backend == "mrcal" or args.compare_mrcal:
+        from calibration.mrcal_backend import calibrate_mrcal
+
+        lensmodel = {8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}.get(args.coefficients, "LENSMODEL_OPENCV5")
+        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), lensmodel)
+        summary["mrcal"] = {"rms_px": m.rms, "worst_px": m.worst, "outliers": m.outliers, "points": m.points,
+                            "fx": [c.K[0, 0] for c in m.cameras]}
+        if args.backend == "mrcal":
+            cameras = m.cameras
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_cameras_json(out / "cameras.json", cameras, {"board": board.text})
+    write_opencv_yaml(out / "cameras.yaml", cameras)
+    write_colmap(out / "colmap", cameras)
+    for c in cameras:
+        write_cameramodel(out / f"{c.id}.cameramodel", c)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    report = Report(out)
+    write_figures(report, cal, cross_validate(views, sizes, board, args.coefficients, args.outlier_sigma))
+    rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v['fx']:.3f}</td><td>{v['cx']:.3f}</td><td>{v['cy']:.3f}</td>"
+                   f"<td>{v['rms_px']:.4f}</td><td>{v['views']}</td></tr>" for k, v in summary["cameras"].items())
+    figures = "".join(f'<figure><img src="report/{b["file"]}"><figcaption>{html.escape(b["caption"])}</figcaption></figure>'
+                      for b in report.blocks if b["kind"] == "image")
+    (out / "report.html").write_text(f"<!doctype html><meta charset='utf-8'><title>calibration</title>"
+                                     f"<h1>calibration of {len(cameras)} camera(s), {html.escape(board.text)}</h1>"
+                                     f"<table border=1><tr><th>camera</th><th>fx</th><th>cx</th><th>cy</th><th>rms px</th>"
+                                     f"<th>views</th></tr>{rows}</table>{figures}")
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> dict[str, Callable[[argparse.Namespace], int]]:
+    p = sub.add_parser("calibrate-images", help="calibrate one camera (or a stereo pair) from board photos")
+    p.add_argument("--board", required=True, help="e.g. chessboard:9x6:25mm or charuco:5x7:40mm:30mm:DICT_6X6_250")
+    p.add_argument("--out", required=True)
+    p.add_argument("--coefficients", type=int, choices=(3, 4, 5, 8, 12, 14), default=8)
+    p.add_argument("--outlier-sigma", type=float, default=4.0, help="0 keeps every corner")
+    p.add_argument("--min-views", type=int, default=4)
+    p.add_argument("--backend", choices=("opencv", "mrcal"), default="opencv")
+    p.add_argument("--compare-mrcal", action="store_true")
+    p.add_argument("--pair", nargs="+", metavar="LEFT", help="left images of a stereo pair (with --right)")
+    p.add_argument("--right", nargs="+", metavar="RIGHT")
+    p.add_argument("images", nargs="*", metavar="IMAGE")
+    return {"calibrate-images": calibrate_images}
