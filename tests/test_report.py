@@ -144,3 +144,22 @@ def test_site_in_a_real_browser(toy):
         assert driver.find_element("css selector", "figure img").get_property("naturalWidth") > 100
     finally:
         driver.quit()
+
+
+def test_site_for_the_tiny_end_to_end_run(tiny, tmp_path):
+    from conftest import facestudio
+
+    facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store))
+    out = tmp_path / "site"
+    facestudio("report", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(out))
+    pages = sorted(out.rglob("*.html"))
+    assert {p.name for p in pages} >= {"index.html", "history.html", "capture.html", "facemodel.html", "calibrate.html",
+                                       "annotations.html"}
+    images = 0
+    for page in pages:
+        for tag, ref in _refs(page):
+            assert not ref.startswith(("http:", "https:", "//")), f"{page}: external resource {ref}"
+            assert (page.parent / ref.split("#")[0]).resolve().is_file(), f"{page}: {tag} {ref} does not resolve"
+            images += tag == "img"
+    assert images >= 12  # contact sheet, mouth strip, boards, facemodel plots, calibration figures, timelines
+    assert "contact_sheet.jpg" in (out / "stages" / "capture.html").read_text()

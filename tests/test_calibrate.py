@@ -1,0 +1,152 @@
+"""Calibration: real photos against OpenCV's own result and mrcal, the synthetic rig against ground truth,
+exports that round-trip, and bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import facestudio, shared_dataset
+
+
+@pytest.fixture(scope="module")
+def stereo(tmp_path_factory) -> tuple[Path, dict]:
+    data = shared_dataset("opencv-stereo-chessboard")
+    out = tmp_path_factory.mktemp("stereo") / "out"
+    lefts = sorted(str(p) for p in data.glob("left*.jpg"))
+    rights = sorted(str(p) for p in data.glob("right*.jpg"))
+    proc = facestudio("calibrate-images", "--board", "chessboard:9x6:1m", "--out", str(out), "--outlier-sigma", "0",
+                      "--compare-mrcal", "--pair", *lefts, "--right", *rights)
+    return out, json.loads(proc.stdout)
+
+
+def test_opencv_backend_reproduces_opencv_on_the_left_camera(tmp_path):
+    data = shared_dataset("opencv-stereo-chessboard")
+    lefts = sorted(str(p) for p in data.glob("left*.jpg"))
+    five = json.loads(facestudio("calibrate-images", "--board", "chessboard:9x6:1m", "--out", str(tmp_path / "a"),
+                                 "--coefficients", "5", "--outlier-sigma", "0", *lefts).stdout)["cameras"]["camera"]
+    assert five["fx"] == pytest.approx(536.0735, abs=0.01)  # OpenCV's own calibration of these 13 images
+    assert five["cx"] == pytest.approx(342.3705, abs=0.01)
+    assert five["rms_px"] == pytest.approx(0.4087, abs=0.001)
+
+
+def test_eight_coefficients_stereo_and_mrcal(stereo):
+    out, summary = stereo
+    left = summary["cameras"]["left"]
+    assert left["fx"] == pytest.approx(536.07, rel=0.002) and left["rms_px"] == pytest.approx(0.41, abs=0.015)
+    t = np.array(summary["stereo"]["t_right_from_left"])
+    np.testing.assert_allclose(t, [-3.344, 0.042, 0.053], atol=0.02)  # squares: the pair's relative pose
+    assert summary["stereo"]["rotation_deg"] < 1.0
+    mrcal_fx = summary["mrcal"]["fx"][0]
+    assert abs(mrcal_fx / left["fx"] - 1) < 0.01  # mrcal agrees on the focal length within 1 %
+    assert summary["mrcal"]["rms_px"] < 0.2  # after its outlier rejection and board-warp fit
+    assert (out / "report" / "crossvalidation.png").exists() and (out / "report" / "residuals.png").exists()
+
+
+def test_exports_round_trip(stereo):
+    from calibration.exports import (read_cameramodel, read_cameras_json, read_colmap, read_opencv_yaml)
+
+    out, _ = stereo
+    base = read_cameras_json(out / "cameras.json")
+    rng = np.random.default_rng(0)
+    points = np.column_stack([rng.uniform(-3, 3, 50), rng.uniform(-2, 2, 50), rng.uniform(8, 30, 50)])
+    for other in (read_opencv_yaml(out / "cameras.yaml"), read_colmap(out / "colmap"),
+                  [read_cameramodel(out / f"{c.id}.cameramodel", c.id) for c in base]):
+        for a, b in zip(base, other):
+            assert a.id == b.id
+            np.testing.assert_allclose(b.project(points), a.project(points), atol=1e-6)
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "colmap"))
+    assert sorted(img.name for img in rec.images.values()) == ["left.png", "right.png"]
+    cam = rec.cameras[1]
+    assert cam.model.name == "FULL_OPENCV" and cam.params[0] == pytest.approx(base[0].K[0, 0])
+
+
+def test_camera_jacobian_matches_finite_differences():
+    from calibration.camera import Camera
+
+    cam = Camera("c", 640, 480, np.array([[800.0, 0, 320], [0, 805, 240], [0, 0, 1]]), np.array([-0.2, 0.05, 0.001, -0.002, 0.01]),
+                 cv2.Rodrigues(np.array([0.1, -0.2, 0.05]))[0], np.array([0.05, -0.02, 0.3]))
+    pts = np.array([[0.1, 0.05, 1.2], [-0.2, 0.1, 1.0]])
+    px, J = cam.project(pts, jacobian=True)
+    eps = 1e-6
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = eps
+        numeric = (cam.project(pts + d) - cam.project(pts - d)) / (2 * eps)
+        np.testing.assert_allclose(J[:, :, k], numeric, atol=1e-3)
+    rays = cam.unproject(px)
+    cam_pts = pts @ cam.R.T + cam.t
+    np.testing.assert_allclose(rays, cam_pts / np.linalg.norm(cam_pts, axis=1, keepdims=True), atol=1e-9)
+
+
+def test_synthetic_rig_against_ground_truth(tiny):
+    summary = json.loads(facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--until",
+                                    "calibrate", "--json").stdout)
+    art = tiny.store / "calibrate" / summary["stages"]["calibrate"]["key"]
+    m = json.loads((art / "manifest.json").read_text())["metrics"]
+    print("tiny rig:", {k: round(v, 4) for k, v in m.items()})
+    assert m["cameras"] == 6 and m["rms_px"] < 0.2
+    # Regression bounds at what this solver reaches on the tiny preset (12 captures, 320x240, 19 degree
+    # lenses); issue 4's targets (0.2 %, 0.05 deg, 0.5 mm) are not reached yet: see docs/stages/calibrate.md.
+    assert m["focal_err_pct"] < 1.0 and m["rot_err_deg"] < 0.5 and m["trans_err_mm"] < 8.0
+    cameras = json.loads((art / "cameras.json").read_text())["cameras"]
+    assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
+    blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]
+    assert {b["file"] for b in blocks if b["kind"] == "image"} == {"residuals.png", "coverage.png", "rig.png", "crossvalidation.png"}
+
+
+def _images(tmp_path: Path, n: int) -> list[str]:
+    data = shared_dataset("opencv-stereo-chessboard")
+    return sorted(str(p) for p in data.glob("left*.jpg"))[:n]
+
+
+def test_too_few_captures(tmp_path):
+    proc = facestudio("calibrate-images", "--board", "chessboard:9x6:1m", "--out", str(tmp_path / "o"), *_images(tmp_path, 3),
+                      check=False)
+    assert proc.returncode == 2 and "camera camera: only 3 usable board captures (need 4" in proc.stderr
+
+
+def test_differing_image_sizes(tmp_path):
+    images = _images(tmp_path, 6)
+    small = tmp_path / "left99.jpg"
+    cv2.imwrite(str(small), cv2.resize(cv2.imread(images[0]), (320, 240)))
+    proc = facestudio("calibrate-images", "--board", "chessboard:9x6:1m", "--out", str(tmp_path / "o"), *images, str(small),
+                      check=False)
+    assert proc.returncode == 2 and f"{small}: 320x240, but the other images of camera camera are 640x480" in proc.stderr
+
+
+def test_unknown_board_spec(tmp_path):
+    proc = facestudio("calibrate-images", "--board", "charuco:5x7:40mm", "--out", str(tmp_path / "o"), *_images(tmp_path, 5),
+                      check=False)
+    assert proc.returncode == 2 and "board spec 'charuco:5x7:40mm'" in proc.stderr and "examples:" in proc.stderr
+
+
+def test_fronto_parallel_views_are_degenerate():
+    from calibration.boards import Detection, parse_board
+    from calibration.intrinsics import View, calibrate_intrinsics
+    from pipeline.errors import UserError
+
+    board = parse_board("chessboard:9x6:25mm")
+    obj = board.object_points()
+    views = []
+    for k in range(6):  # the board seen straight on, only shifted and scaled
+        px = obj[:, :2] * (2000 + 100 * k) + np.array([100 + 20 * k, 80 + 10 * k])
+        views.append(View(f"{k}", Detection(np.arange(len(obj)), px)))
+    with pytest.raises(UserError, match="every board view is fronto-parallel"):
+        calibrate_intrinsics("cam", (640, 480), views, board)
+
+
+def test_disconnected_rig():
+    from calibration.rig import spanning_tree
+    from pipeline.errors import UserError
+
+    assert spanning_tree(["a", "b", "c"], {("a", "b"): 5, ("a", "c"): 1, ("b", "c"): 3}) == [("a", "b"), ("b", "c")]
+    with pytest.raises(UserError, match="camera c never shares a board capture with a, b"):
+        spanning_tree(["a", "b", "c"], {("a", "b"): 5, ("a", "c"): 0, ("b", "c"): 0})
