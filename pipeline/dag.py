@@ -15,7 +15,6 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .checks import CheckSpec
-from .errors import SpecError
 from .yamlfile import YamlDocument, load_yaml, validation_error
 
 STAGE_NAME = re.compile(r"^[a-z][a-z0-9_]*$")

@@ -4,7 +4,6 @@ exports that round-trip, and bad input."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import cv2

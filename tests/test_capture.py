@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO, facestudio
+from conftest import facestudio
 
 
 def _frames(artifact: Path, take: str, cam: str) -> list[Path]:

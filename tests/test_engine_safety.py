@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from conftest import TOY_DAG, ToyProject, digests, ran
+from conftest import TOY_DAG, ToyProject, digests
 
 
 def _start_slow_run(toy: ToyProject, slow_item: str) -> tuple[subprocess.Popen, str]:

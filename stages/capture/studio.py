@@ -35,7 +35,11 @@ class RigSpec(BaseModel):
     gain_jitter: float = 0.05
 
 
-def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 1.0, 0.0])) -> tuple[np.ndarray, np.ndarray]:
+WORLD_UP = np.array([0.0, 1.0, 0.0])
+ACTOR_CENTRE = np.array([0.0, 0.0, 0.02])  # where the cameras look: just in front of the head's centre
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = WORLD_UP) -> tuple[np.ndarray, np.ndarray]:
     """World-to-camera R, t of an OpenCV camera at `centre` looking at `target`, image up along `up`."""
     z = target - centre
     z = z / np.linalg.norm(z)
@@ -46,11 +50,10 @@ def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0
     return R, -R @ centre
 
 
-def make_rig(spec: RigSpec, rng: np.random.Generator, target: np.ndarray = np.array([0.0, 0.0, 0.02])) -> list[Camera]:
+def make_rig(spec: RigSpec, rng: np.random.Generator, target: np.ndarray = ACTOR_CENTRE) -> list[Camera]:
     cameras = []
-    ring_names = {0: "eye"}
     for ring in spec.rings:
-        name = ring_names.get(int(np.sign(ring.elevation_deg)), "high" if ring.elevation_deg > 0 else "low")
+        name = "eye" if ring.elevation_deg == 0 else ("high" if ring.elevation_deg > 0 else "low")
         for az in ring.azimuths_deg:
             el, a = np.radians(ring.elevation_deg), np.radians(az)
             direction = np.array([np.cos(el) * np.sin(a), np.sin(el), np.cos(el) * np.cos(a)])

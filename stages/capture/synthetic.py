@@ -22,7 +22,7 @@ from stages.labels import LabelTable
 from .performance import ScriptSpec, Take, build_script, frame_labels
 from .render import Material, Renderer, sensor
 from .rig import CONTROLS, Rig, procedural_head, write_rig
-from .studio import Camera, RigSpec, look_at, make_rig, pose_matrix
+from .studio import RigSpec, look_at, make_rig, pose_matrix
 
 BACKGROUND = (0.36, 0.38, 0.41)
 
