@@ -14,6 +14,7 @@ stages:
     sources:
       recording: {include: [session.yaml, "calib/**", "takes/**", "ground_truth/**"], optional: true}
       label_table: {include: ["**"]}
+      actor_rig: {include: ["**"], optional: true}  # a supplied rig the synthetic studio renders
     params:
       mode: synthetic
       seed: 0

@@ -172,7 +172,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     first_label = text.split("<ANNOTATION_VALUE>")[1].split("<")[0]
     fixed = "a" if first_label != "a" else "E"
     eaf.write_text(text.replace(f"<ANNOTATION_VALUE>{first_label}<", f"<ANNOTATION_VALUE>{fixed}<", 1))
-    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "stale"}
+    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "stale", "calibrate": "cached"}
     second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
     assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"annotations"}
     art = store / "annotations" / second["stages"]["annotations"]["key"]
@@ -185,7 +185,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     third = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
     assert third["stages"]["annotations"]["state"] == "ran"
     assert third["stages"]["annotations"]["digest"] == second["stages"]["annotations"]["digest"]
-    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "cached"}
+    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "cached", "calibrate": "cached"}
 
 
 def test_annotation_problems_in_a_run_name_the_file(tiny, tmp_path):

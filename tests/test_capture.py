@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import facestudio
+from conftest import REPO, facestudio, shared_dataset
 
 
 def _frames(artifact: Path, take: str, cam: str) -> list[Path]:
@@ -203,3 +203,46 @@ def test_dlib_sees_a_face(tiny):
     assert len(rates) >= 4
     assert min(rates.values()) >= 0.8, rates
     assert float(np.mean(nmes)) <= 0.10
+
+
+def test_synthetic_studio_renders_a_supplied_rig(tmp_path):
+    """The same generator plays the performance on ICT-FaceKit (ARKit-style targets)."""
+    ict = shared_dataset("ict-facekit") / "FaceXModel"
+    spec = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
+    spec["dag"] = str(REPO / "dag.yaml")
+    spec["sources"] = {"actor_rig": str(ict), "rig": str(ict)}
+    synthetic = spec["params"]["capture"]["synthetic"]
+    synthetic["studio"]["rings"] = [{"elevation_deg": 0, "azimuths_deg": [0]}]
+    synthetic["script"].update(words_per_take=1, expression_takes=[["openmouth"]])
+    synthetic["board_captures"] = 2
+    readme = (ict.parent / "README.upstream.md").read_text()
+    import re
+
+    landmarks = [int(x) for x in re.search(r"Multi-PIE 68 point facial landmarks indices:\s*\n\s*\n\s*([\d, ]+)", readme).group(1).split(",")]
+    synthetic["rig"] = {"neutral": "generic_neutral_mesh.obj", "targets": "*.obj", "scale": 0.01, "landmarks": landmarks,
+                        "offset": [0.0, 0.015, -0.02]}
+    path = tmp_path / "ict.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    summary = json.loads(facestudio("run", "--dataset", str(path), "--store", str(tmp_path / "s"), "--until", "capture",
+                                    "--json").stdout)
+    art = tmp_path / "s" / "capture" / summary["stages"]["capture"]["key"]
+    from stages.ground_truth import ground_truth
+
+    gt = ground_truth(art)
+    take = gt.take("expressions01")
+    info = gt.labels("expressions01")
+    seq = info["sequences"][0]
+    peak = (seq["start"] + seq["end"]) // 2
+    cam = "eye_p000_l"
+    ci = info["cameras"].index(cam)
+    rest = cv2.imread(str(art / "frames" / "expressions01" / cam / "000000.png")).astype(float)
+    open_ = cv2.imread(str(art / "frames" / "expressions01" / cam / f"{peak:06d}.png")).astype(float)
+    lm_rest, lm_open = take["landmarks2d"][0, ci], take["landmarks2d"][peak, ci]
+    assert np.linalg.norm(lm_open[57] - lm_open[51]) > np.linalg.norm(lm_rest[57] - lm_rest[51]) + 5  # the jaw opened
+    x0, y0 = lm_open[48:68].min(0).astype(int)
+    x1, y1 = lm_open[48:68].max(0).astype(int)
+    assert np.abs(open_[y0:y1, x0:x1] - rest[y0:y1, x0:x1]).mean() > 5  # and the mouth region shows it
+    background = rest[2, 2]
+    for p in lm_rest[[8, 30, 36, 45]]:
+        assert np.abs(rest[int(p[1]), int(p[0])] - background).sum() > 30  # landmarks fall on the face
+    assert not (art / "rig").exists()  # the studio's own rig stays where the dataset keeps it

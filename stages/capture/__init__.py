@@ -41,12 +41,15 @@ def run(ctx: StageContext) -> None:
         root = ctx.out_dir / "recording"
         ctx.log.info("rendering the synthetic studio into %s", root)
         progress = ctx.progress.start(1, "render")
+        rig_source = ctx.sources.get("actor_rig")
         summary = render_recording(spec, table, root, ctx.params["seed"],
-                                   lambda what, done, total: _update(progress, done, total))
+                                   lambda what, done, total: _update(progress, done, total),
+                                   rig_folder=rig_source.root if rig_source is not None else None)
         render_seconds = time.perf_counter() - started
         ctx.metrics["render_camera_frames_per_s"] = summary["camera_frames"] / render_seconds
         for sub in ("rig", "annotations", "ground_truth"):
-            shutil.copytree(root / sub, ctx.out_dir / sub)
+            if (root / sub).is_dir():
+                shutil.copytree(root / sub, ctx.out_dir / sub)
     elif mode == "recording":
         source = ctx.sources["recording"]
         if source.root is None:

@@ -53,6 +53,26 @@ EXPRESSION_SHAPES: dict[str, dict[str, float]] = {
 }
 VOWELS = set("aeiouyIEOUY&Q@")
 
+# The procedural rig's controls on an ARKit-style rig (ICT-FaceKit and most production rigs).
+ARKIT_CONTROLS: dict[str, dict[str, float]] = {
+    "jaw_open": {"jawOpen": 1.0},
+    "lip_round": {"mouthFunnel": 0.7, "mouthPucker": 0.5},
+    "lip_press": {"mouthPress_L": 1.0, "mouthPress_R": 1.0},
+    "lip_stretch": {"mouthStretch_L": 1.0, "mouthStretch_R": 1.0},
+    "smile_left": {"mouthSmile_L": 1.0},
+    "smile_right": {"mouthSmile_R": 1.0},
+    "upper_lip_raise": {"mouthUpperUp_L": 1.0, "mouthUpperUp_R": 1.0},
+    "lower_lip_tuck": {"mouthRollLower": 1.0},
+    "lower_lip_down": {"mouthLowerDown_L": 1.0, "mouthLowerDown_R": 1.0},
+    "frown": {"mouthFrown_L": 1.0, "mouthFrown_R": 1.0},
+    "cheek_puff": {"cheekPuff_L": 1.0, "cheekPuff_R": 1.0},
+    "brow_inner_up": {"browInnerUp_L": 1.0, "browInnerUp_R": 1.0},
+    "brow_outer_up": {"browOuterUp_L": 1.0, "browOuterUp_R": 1.0},
+    "brow_down": {"browDown_L": 1.0, "browDown_R": 1.0},
+    "nose_wrinkle": {"noseSneer_L": 1.0, "noseSneer_R": 1.0},
+    "tongue_up": {},
+}
+
 
 class ScriptSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")

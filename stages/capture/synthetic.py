@@ -16,15 +16,30 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
 from calibration.boards import BoardSpec, parse_board
+from pipeline.errors import UserError
 from stages.annotation_files import Interval, write_eaf, write_textgrid
 from stages.labels import LabelTable
 
-from .performance import ScriptSpec, Take, build_script, frame_labels
+from .performance import ARKIT_CONTROLS, ScriptSpec, Take, build_script, frame_labels
 from .render import Material, Renderer, sensor
-from .rig import CONTROLS, Rig, procedural_head, write_rig
+from .rig import CONTROLS, Rig, load_rig, procedural_head, write_rig
 from .studio import RigSpec, look_at, make_rig, pose_matrix
 
 BACKGROUND = (0.36, 0.38, 0.41)
+
+
+class SuppliedRig(BaseModel):
+    """How to drive a rig the dataset brings (source `rig`) instead of the procedural head."""
+
+    model_config = ConfigDict(extra="forbid")
+    neutral: str = "neutral.obj"
+    targets: str = "targets/*.obj"
+    exclude: list[str] = []
+    landmarks: list[int] = []  # empty: the rig folder's landmarks.json
+    scale: float = 1.0  # to metres
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # metres, added after scaling
+    controls: dict[str, dict[str, float]] = Field(default_factory=lambda: dict(ARKIT_CONTROLS))
+    skin: tuple[float, float, float] = (0.80, 0.60, 0.50)
 
 
 class SyntheticSpec(BaseModel):
@@ -32,6 +47,7 @@ class SyntheticSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     actor: str = "synthetic-actor"
+    rig: SuppliedRig | None = None
     studio: RigSpec
     script: ScriptSpec = Field(default_factory=ScriptSpec)
     board: str = "charuco:5x7:40mm:30mm:DICT_6X6_250"
@@ -81,13 +97,36 @@ def _head_world(rig: Rig, weights: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return rig.deformed(weights) @ R.T + t
 
 
+def supplied_rig(folder: Path, spec: SuppliedRig) -> Rig:
+    """A studio's rig driven by the performance's controls: each control becomes a fixed blend of the
+    rig's own targets (spec.controls), so the script plays on any rig."""
+    rig = load_rig(folder, spec.neutral, spec.targets, spec.landmarks or None, spec.scale, tuple(spec.exclude))
+    missing = sorted({t for mix in spec.controls.values() for t in mix} - set(rig.targets))
+    if missing:
+        raise UserError(f"{folder}: the rig has no targets {', '.join(missing)} named in capture param synthetic.rig.controls")
+    offset = np.asarray(spec.offset, float)
+    targets = {c: sum((w * rig.targets[t] for t, w in spec.controls.get(c, {}).items()), np.zeros_like(rig.vertices))
+               for c in CONTROLS}
+    albedo = np.zeros((4, 4, 3), np.uint8) + (np.asarray(spec.skin) * 255).astype(np.uint8)
+    uvs = rig.uvs if rig.uvs is not None else np.full((len(rig.vertices), 2), 0.5)
+    return Rig(rig.vertices + offset, rig.faces, uvs, targets, rig.landmarks, albedo, None, rig.name)
+
+
 def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: int,
-                     progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
-    """Render the whole synthetic recording into `out` in the studio layout; returns a summary."""
+                     progress: Callable[[str, int, int], None] | None = None, rig_folder: Path | None = None) -> dict[str, Any]:
+    """Render the whole synthetic recording into `out` in the studio layout; returns a summary.
+
+    With `rig_folder` (and spec.rig) the actor is that rig; it is not copied into the recording,
+    since the dataset already holds it."""
     from .recording import write_video
 
     rng = np.random.default_rng(seed)
-    rig = procedural_head(texture_size=spec.texture_size, seed=seed)
+    if spec.rig is not None:
+        if rig_folder is None:
+            raise UserError("capture param synthetic.rig is set, but the dataset gives no `actor_rig` source folder")
+        rig = supplied_rig(rig_folder, spec.rig)
+    else:
+        rig = procedural_head(texture_size=spec.texture_size, seed=seed)
     cameras = make_rig(spec.studio, rng)
     board = parse_board(spec.board)
     takes = build_script(spec.script, table, rng)
@@ -96,7 +135,8 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
     gt = out / "ground_truth"
     gt.mkdir(parents=True)
     (gt / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in cameras]}, indent=1))
-    write_rig(rig, out / "rig")
+    if spec.rig is None:
+        write_rig(rig, out / "rig")
 
     total = sum(t.frames for t in takes) * len(cameras) + spec.board_captures * len(cameras)
     done = 0
