@@ -174,9 +174,9 @@ class Engine:
                     self.observer.stage_finished(state)
                 ok = all(s.state in ("cached", "ran") for s in states.values())
                 status = "ok" if ok else "failed"
-            except UserError as exc:
+            except UserError:
                 status = "error"
-                raise exc
+                raise
             finally:
                 self.catalog.flush_stats()
                 self.catalog.end_run(run_id, status)
