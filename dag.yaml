@@ -3,7 +3,7 @@
 # `code` (shared modules whose source also enters the stage's code digest).
 sources:
   label_table: datasets/visemes.yaml
-benchmarks: [stages.capture.bench, stages.annotations.bench]
+benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench]
 commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli]
 stages:
   capture:
