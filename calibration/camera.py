@@ -86,6 +86,3 @@ class Camera:
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
         return cv2.undistortPoints(pixels.reshape(-1, 1, 2).astype(np.float64), self.K, self.dist, None, None, None,
                                    criteria).reshape(-1, 2)
-
-    def undistort_image(self, image: np.ndarray) -> np.ndarray:
-        return cv2.undistort(image, self.K, self.dist)

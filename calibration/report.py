@@ -24,6 +24,24 @@ def _grid(n: int) -> tuple[int, int]:
     return -(-n // cols), cols
 
 
+def write_backend_difference(report: Report, opencv: list, mrcal: list) -> None:
+    """How far OpenCV's and mrcal's intrinsics disagree over the image, per camera (pixels)."""
+    from .pipeline import projection_difference
+
+    plt = _plt()
+    pairs = list(zip(opencv, mrcal))[:4]
+    fig, axes = plt.subplots(1, len(pairs), figsize=(3.6 * len(pairs), 2.9), squeeze=False)
+    for ax, (a, b) in zip(axes[0], pairs):
+        diff = projection_difference(a, b)
+        im = ax.imshow(diff, extent=(0, a.width, a.height, 0), cmap="magma", vmin=0)
+        ax.set_title(f"{a.id}: median {np.median(diff):.2f} px", fontsize=8)
+        fig.colorbar(im, ax=ax, fraction=0.04)
+        ax.tick_params(labelsize=6)
+    fig.tight_layout()
+    report.image("opencv_vs_mrcal.png", fig, "Projection difference between the OpenCV and the mrcal intrinsics over the image.")
+    plt.close(fig)
+
+
 def write_figures(report: Report, cal: Calibration, crossval: dict[str, np.ndarray]) -> None:
     plt = _plt()
     cams = list(cal.intrinsics)

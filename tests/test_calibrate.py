@@ -45,6 +45,7 @@ def test_eight_coefficients_stereo_and_mrcal(stereo):
     assert abs(mrcal_fx / left["fx"] - 1) < 0.01  # mrcal agrees on the focal length within 1 %
     assert summary["mrcal"]["rms_px"] < 0.2  # after its outlier rejection and board-warp fit
     assert (out / "report" / "crossvalidation.png").exists() and (out / "report" / "residuals.png").exists()
+    assert (out / "report" / "opencv_vs_mrcal.png").exists()
 
 
 def test_exports_round_trip(stereo):
@@ -98,7 +99,8 @@ def test_synthetic_rig_against_ground_truth(tiny):
     cameras = json.loads((art / "cameras.json").read_text())["cameras"]
     assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
     blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]
-    assert {b["file"] for b in blocks if b["kind"] == "image"} == {"residuals.png", "coverage.png", "rig.png", "crossvalidation.png"}
+    assert {b["file"] for b in blocks if b["kind"] == "image"} == {"residuals.png", "coverage.png", "rig.png", "crossvalidation.png",
+                                                                   "opencv_vs_mrcal.png"}
 
 
 def _images(tmp_path: Path, n: int) -> list[str]:

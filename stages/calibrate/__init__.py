@@ -20,7 +20,7 @@ def run(ctx: StageContext) -> None:
     from calibration.boards import parse_board
     from calibration.exports import write_cameramodel, write_cameras_json, write_colmap, write_opencv_yaml
     from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
-    from calibration.report import write_figures
+    from calibration.report import write_backend_difference, write_figures
     from calibration.rig import pose_errors
     from stages.ground_truth import ground_truth
 
@@ -105,3 +105,5 @@ def run(ctx: StageContext) -> None:
         ctx.report.table([{"camera": c, "captures without corners": ", ".join(v)} for c, v in failed.items() if v],
                          title="captures where the board was not found")
     write_figures(ctx.report, cal, crossval)
+    if mrcal is not None:
+        write_backend_difference(ctx.report, cal.cameras, mrcal.cameras)

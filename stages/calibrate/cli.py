@@ -30,7 +30,7 @@ def calibrate_images(args: argparse.Namespace) -> int:
     from calibration.boards import parse_board
     from calibration.exports import write_cameramodel, write_cameras_json, write_colmap, write_opencv_yaml
     from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
-    from calibration.report import write_figures
+    from calibration.report import write_backend_difference, write_figures
     from pipeline.context import Report
 
     board = parse_board(args.board)
@@ -69,6 +69,9 @@ def calibrate_images(args: argparse.Namespace) -> int:
                             "fx": [c.K[0, 0] for c in m.cameras]}
         if args.backend == "mrcal":
             cameras = m.cameras
+        mrcal_cameras = m.cameras
+    else:
+        mrcal_cameras = None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_cameras_json(out / "cameras.json", cameras, {"board": board.text})
@@ -79,6 +82,8 @@ def calibrate_images(args: argparse.Namespace) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     report = Report(out)
     write_figures(report, cal, cross_validate(views, sizes, board, args.coefficients, args.outlier_sigma))
+    if mrcal_cameras is not None:
+        write_backend_difference(report, cal.cameras, mrcal_cameras)
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v['fx']:.3f}</td><td>{v['cx']:.3f}</td><td>{v['cy']:.3f}</td>"
                    f"<td>{v['rms_px']:.4f}</td><td>{v['views']}</td></tr>" for k, v in summary["cameras"].items())
     figures = "".join(f'<figure><img src="report/{b["file"]}"><figcaption>{html.escape(b["caption"])}</figcaption></figure>'
