@@ -135,10 +135,35 @@ class Engine:
             last = self.catalog.last_state(name, key)
             if last is not None and last["state"] == "failed":
                 out.append(StageState(name, "failed", key, message=last["message"]))
+            elif name in seen:
+                current = {i: done[i][1] for i in stage.spec.inputs}
+                out.append(StageState(name, "stale", key, message=self._why_stale(stage, key, current)))
             else:
-                out.append(StageState(name, "stale" if name in seen else "missing", key))
+                out.append(StageState(name, "missing", key))
         self.catalog.flush_stats()
         return out
+
+    def _why_stale(self, stage: Stage, key: str, input_digests: dict[str, str]) -> str:
+        """What differs from the stage's latest artifact: code, params, inputs or sources."""
+        previous = self.catalog.previous_key(stage.name, self.dataset.name, key)
+        old = self.store.manifest(stage.name, previous) if previous else None
+        if old is None:
+            return ""
+        changed = []
+        if old["code_version"] != self.code(stage):
+            changed.append("code")
+        params = self.dataset.params[stage.name]
+        names = sorted(k for k in set(params) | set(old["params"]) if params.get(k) != old["params"].get(k))
+        if names:
+            changed.append("params " + ", ".join(names))
+        absent = SourceSet("", None).digest
+        for name, source in self.sources_of(stage).items():
+            if old["sources"].get(name, {}).get("digest", absent) != source.digest:
+                changed.append(f"source {name}")
+        for name, digest in input_digests.items():
+            if old["inputs"].get(name, {}).get("digest") != digest:
+                changed.append(f"input {name}")
+        return "changed since " + previous + ": " + ", ".join(changed) if changed else ""
 
     def current_key(self, name: str) -> str | None:
         if name not in self.dag.stages:

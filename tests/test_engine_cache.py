@@ -24,6 +24,9 @@ def test_param_change_reruns_that_stage_and_dependents(toy):
     toy.run()
     toy.write_spec({"name": "toy", "dag": "dag.yaml", "sources": {"data": "data"}, "params": {"square": {"power": 3}}})
     assert toy.status() == {"ingest": "cached", "square": "stale", "side": "cached", "summary": "stale", "final": "stale"}
+    why = json.loads(toy.fs("status", "--dataset", str(toy.spec), "--store", str(toy.store), "--json").stdout)["stages"]
+    assert why["square"]["message"].endswith(": params power")
+    assert why["summary"]["message"] == "waits for square"
     toy.executions()
     again = toy.run()
     assert ran(again) == {"square", "summary", "final"}
@@ -35,6 +38,8 @@ def test_code_change_reruns_only_that_stage(toy):
     toy.run()
     side = toy.root / "toystages" / "side.py"
     side.write_text(side.read_text() + "\n# a comment is a code change\n")
+    why = json.loads(toy.fs("status", "--dataset", str(toy.spec), "--store", str(toy.store), "--json").stdout)["stages"]
+    assert why["side"]["state"] == "stale" and why["side"]["message"].endswith(": code")
     assert ran(toy.run()) == {"side"}
 
 
@@ -50,6 +55,8 @@ def test_code_change_with_identical_output_stops_propagation(toy):
 def test_input_file_change_reruns_one_chunk(toy):
     first = toy.run()
     toy.set_number("a", 3, 4)
+    why = json.loads(toy.fs("status", "--dataset", str(toy.spec), "--store", str(toy.store), "--json").stdout)["stages"]
+    assert why["ingest"]["message"].endswith(": source data")
     toy.executions()
     again = toy.run()
     assert ran(again) == {"ingest", "square", "side", "summary", "final"}
