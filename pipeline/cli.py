@@ -103,9 +103,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 def _current_manifest(args: argparse.Namespace) -> dict[str, Any]:
     engine = _engine(args)
     try:
-        key = engine.current_key(args.stage)
-        if key is None:
-            raise UserError(f"stage {args.stage!r} has no current artifact in {args.store}: run `facestudio run` first")
+        key = engine.require_current_key(args.stage)
         manifest = engine.store.manifest(args.stage, key)
         assert manifest is not None
         return manifest
@@ -142,9 +140,7 @@ def cmd_lineage(args: argparse.Namespace) -> int:
 
     engine = _engine(args)
     try:
-        key = engine.current_key(args.stage)
-        if key is None:
-            raise UserError(f"stage {args.stage!r} has no current artifact in {args.store}: run `facestudio run` first")
+        key = engine.require_current_key(args.stage)
         tree = lineage_tree(engine.catalog, engine.store, args.stage, key)
     finally:
         engine.close()
@@ -180,9 +176,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_qa(args: argparse.Namespace) -> int:
     engine = _engine(args)
     try:
-        key = engine.current_key(args.stage)
-        if key is None:
-            raise UserError(f"stage {args.stage!r} has no current artifact to {args.decision}: run `facestudio run` first")
+        key = engine.require_current_key(args.stage)
         engine.catalog.record_approval(args.stage, key, args.decision, args.note)
     finally:
         engine.close()

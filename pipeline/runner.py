@@ -173,6 +173,14 @@ class Engine:
                 return state.key if state.state == "cached" else None
         return None
 
+    def require_current_key(self, name: str) -> str:
+        """The current key of a cached stage, or a UserError saying how to make it."""
+        key = self.current_key(name)
+        if key is None:
+            raise UserError(f"stage {name!r} has no current artifact in {self.store.root}: "
+                            f"run `facestudio run --dataset {self.dataset.path} --until {name}` first")
+        return key
+
     # --- running ---
     def run(self, until: str | None = None, force: list[str] | None = None,
             executor: Executor | None = None, command: str = "") -> tuple[int, list[StageState]]:

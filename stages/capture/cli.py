@@ -23,11 +23,9 @@ def export_recording(args: argparse.Namespace) -> int:
     dataset = load_dataset(Path(args.dataset))
     engine = Engine(dataset, ArtifactStore(Path(args.store)))
     try:
-        key = engine.current_key("capture")
+        key = engine.require_current_key("capture")
     finally:
         engine.close()
-    if key is None:
-        raise UserError(f"capture has no current artifact for {args.dataset}: run `facestudio run --dataset {args.dataset} --until capture`")
     source = recording_path(engine.store.artifact_dir("capture", key))
     if not source.is_dir():
         raise UserError(f"{args.dataset}: capture ingested a real recording; only synthetic recordings can be exported")
