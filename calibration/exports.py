@@ -12,7 +12,9 @@ import numpy as np
 
 from .camera import Camera
 
-MRCAL_MODELS = {5: "LENSMODEL_OPENCV5", 8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}
+def mrcal_lensmodel(coefficients: int) -> str:
+    """mrcal's OpenCV model holding these coefficients (3 and 4 are 5 with terms fixed at 0; 14 is cut to 12)."""
+    return "LENSMODEL_OPENCV5" if coefficients <= 5 else ("LENSMODEL_OPENCV8" if coefficients <= 8 else "LENSMODEL_OPENCV12")
 
 
 def write_cameras_json(path: Path, cameras: list[Camera], extra: dict | None = None) -> None:
@@ -111,7 +113,7 @@ def read_colmap(folder: Path) -> list[Camera]:
 def write_cameramodel(path: Path, camera: Camera) -> None:
     """mrcal's .cameramodel: a Python literal; extrinsics are rt_cam_ref (rvec, t), world-to-camera."""
     n = len(camera.dist)
-    lensmodel = MRCAL_MODELS.get(n, "LENSMODEL_OPENCV8")
+    lensmodel = mrcal_lensmodel(n)
     dist = np.zeros(int(lensmodel.rsplit("OPENCV", 1)[1]))
     dist[:min(n, len(dist))] = camera.dist[:len(dist)]
     intrinsics = [camera.K[0, 0], camera.K[1, 1], camera.K[0, 2], camera.K[1, 2], *dist]

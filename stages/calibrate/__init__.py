@@ -18,7 +18,8 @@ from pipeline.errors import UserError
 
 def run(ctx: StageContext) -> None:
     from calibration.boards import parse_board
-    from calibration.exports import write_cameramodel, write_cameras_json, write_colmap, write_opencv_yaml
+    from calibration.exports import (mrcal_lensmodel, write_cameramodel, write_cameras_json, write_colmap,
+                                     write_opencv_yaml)
     from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
     from calibration.report import write_backend_difference, write_figures
     from calibration.rig import pose_errors
@@ -49,9 +50,8 @@ def run(ctx: StageContext) -> None:
         from calibration.mrcal_backend import calibrate_mrcal
 
         focal = float(np.median([r.camera.K[0, 0] for r in cal.intrinsics.values()]))
-        lensmodel = {8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}.get(p["coefficients"], "LENSMODEL_OPENCV5")
         try:
-            mrcal = calibrate_mrcal(views, board, sizes[cameras[0].id], focal, lensmodel=lensmodel)
+            mrcal = calibrate_mrcal(views, board, sizes[cameras[0].id], focal, lensmodel=mrcal_lensmodel(p["coefficients"]))
         except UserError as exc:
             if p["backend"] == "mrcal":
                 raise

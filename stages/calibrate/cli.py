@@ -28,7 +28,8 @@ def _capture_names(paths: list[Path]) -> dict[str, Path]:
 
 def calibrate_images(args: argparse.Namespace) -> int:
     from calibration.boards import parse_board
-    from calibration.exports import write_cameramodel, write_cameras_json, write_colmap, write_opencv_yaml
+    from calibration.exports import (mrcal_lensmodel, write_cameramodel, write_cameras_json, write_colmap,
+                                     write_opencv_yaml)
     from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
     from calibration.report import write_backend_difference, write_figures
     from pipeline.context import Report
@@ -63,8 +64,7 @@ def calibrate_images(args: argparse.Namespace) -> int:
     if args.backend == "mrcal" or args.compare_mrcal:
         from calibration.mrcal_backend import calibrate_mrcal
 
-        lensmodel = {8: "LENSMODEL_OPENCV8", 12: "LENSMODEL_OPENCV12"}.get(args.coefficients, "LENSMODEL_OPENCV5")
-        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), lensmodel)
+        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), mrcal_lensmodel(args.coefficients))
         summary["mrcal"] = {"rms_px": m.rms, "worst_px": m.worst, "outliers": m.outliers, "points": m.points,
                             "fx": [c.K[0, 0] for c in m.cameras]}
         if args.backend == "mrcal":
