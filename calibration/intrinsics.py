@@ -35,6 +35,7 @@ class IntrinsicResult:
     rvecs: list[np.ndarray]  # board-to-camera, per used view
     tvecs: list[np.ndarray]
     residuals: dict[str, np.ndarray]  # view -> (N, 2) observed - projected, inliers only
+    points: dict[str, np.ndarray]  # view -> (N, 2) the observed pixels those residuals belong to
     rejected_views: list[str]
     rejected_points: int
 
@@ -87,10 +88,11 @@ def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View
         _, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, size, K0, np.zeros(n_dist), flags=flags,
                                                        criteria=criteria)
         dist = dist.ravel()[:n_dist]
-        residuals = {}
+        residuals, points = {}, {}
         for v, o, im, r, t in zip(active, objs, imgs, rvecs, tvecs):
             proj = cv2.projectPoints(o.astype(np.float64), r, t, K, dist)[0].reshape(-1, 2)
-            residuals[v.name] = im.astype(np.float64) - proj
+            points[v.name] = im.astype(np.float64)
+            residuals[v.name] = points[v.name] - proj
         all_r = np.concatenate([np.linalg.norm(r, axis=1) for r in residuals.values()])
         sigma = 1.4826 * np.median(all_r) + 1e-9
         changed = False
@@ -109,6 +111,6 @@ def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View
             break
     camera = Camera(camera_id, size[0], size[1], K, dist)
     result = IntrinsicResult(camera, [v.name for v in active], [r.ravel() for r in rvecs], [t.ravel() for t in tvecs],
-                             residuals, rejected_views, int(sum((~m).sum() for m in masks.values())))
+                             residuals, points, rejected_views, int(sum((~m).sum() for m in masks.values())))
     camera.rms_px = result.rms
     return result

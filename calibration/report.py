@@ -42,49 +42,58 @@ def write_backend_difference(report: Report, opencv: list, mrcal: list) -> None:
     plt.close(fig)
 
 
-def write_figures(report: Report, cal: Calibration, crossval: dict[str, np.ndarray]) -> None:
+def _residual_field(cal: Calibration) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:
+    """Per camera: (observed pixels, residuals) of every view, from the joint solve where there is one."""
+    field: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {c: [] for c in cal.intrinsics}
+    if cal.rig is not None:
+        for key, r in cal.rig.residuals.items():
+            field[key[0]].append((cal.rig.points[key], r))
+    else:
+        for c, res in cal.intrinsics.items():
+            field[c] = [(res.points[v], res.residuals[v]) for v in res.residuals]
+    return field
+
+
+def _per_camera(report: Report, cal: Calibration, name: str, caption: str, draw) -> None:
+    """One panel per camera, `draw(ax, camera_id, (width, height))` filling each."""
     plt = _plt()
     cams = list(cal.intrinsics)
     rows, cols = _grid(len(cams))
-    residuals = {c: {} for c in cams}
-    if cal.rig is not None:
-        for (c, v), r in cal.rig.residuals.items():
-            residuals[c][v] = r
-    else:
-        residuals = {c: res.residuals for c, res in cal.intrinsics.items()}
-    corners = {c: {v.name: v.detection for v in cal.views[c]} for c in cams}
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
     for ax, c in zip(axes.ravel(), cams):
-        w, h = cal.size[c]
-        for v, r in residuals[c].items():
-            det = corners[c][v]
-            pts = det.corners[: len(r)] if len(det.corners) >= len(r) else det.corners
-            ax.quiver(pts[:, 0], pts[:, 1], r[: len(pts), 0], r[: len(pts), 1], angles="xy", scale_units="xy", scale=0.01,
-                      width=0.003, color="tab:red")
-        ax.set_xlim(0, w)
-        ax.set_ylim(h, 0)
-        ax.set_title(f"{c}: residuals x100", fontsize=8)
-        ax.set_aspect("equal")
+        draw(ax, c, cal.size[c])
         ax.tick_params(labelsize=6)
     for ax in axes.ravel()[len(cams):]:
         ax.axis("off")
     fig.tight_layout()
-    report.image("residuals.png", fig, "Reprojection residuals (observed minus projected), magnified 100 times, per camera.")
+    report.image(name, fig, caption)
     plt.close(fig)
 
-    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
-    for ax, c in zip(axes.ravel(), cams):
-        w, h = cal.size[c]
+
+def write_figures(report: Report, cal: Calibration, crossval: dict[str, np.ndarray]) -> None:
+    plt = _plt()
+    field = _residual_field(cal)
+
+    def residuals(ax, c: str, size: tuple[int, int]) -> None:
+        for pts, r in field[c]:
+            ax.quiver(pts[:, 0], pts[:, 1], r[:, 0], r[:, 1], angles="xy", scale_units="xy", scale=0.01,
+                      width=0.003, color="tab:red")
+        ax.set_xlim(0, size[0])
+        ax.set_ylim(size[1], 0)
+        ax.set_title(f"{c}: residuals x100", fontsize=8)
+        ax.set_aspect("equal")
+
+    def coverage(ax, c: str, size: tuple[int, int]) -> None:
+        w, h = size
         pts = np.concatenate([v.detection.corners for v in cal.views[c]] or [np.zeros((0, 2))])
         hist, _, _ = np.histogram2d(pts[:, 1], pts[:, 0], bins=(12, 16), range=((0, h), (0, w)))
         ax.imshow(hist, extent=(0, w, h, 0), cmap="viridis")
         ax.set_title(f"{c}: corner coverage ({len(pts)})", fontsize=8)
-        ax.tick_params(labelsize=6)
-    for ax in axes.ravel()[len(cams):]:
-        ax.axis("off")
-    fig.tight_layout()
-    report.image("coverage.png", fig, "Where the board corners fell in each image: empty regions leave the distortion unconstrained.")
-    plt.close(fig)
+
+    _per_camera(report, cal, "residuals.png", "Reprojection residuals (observed minus projected), magnified 100 times, per camera.",
+                residuals)
+    _per_camera(report, cal, "coverage.png",
+                "Where the board corners fell in each image: empty regions leave the distortion unconstrained.", coverage)
 
     if cal.rig is not None:
         fig = plt.figure(figsize=(6, 5))

@@ -56,7 +56,8 @@ def spanning_tree(cameras: list[str], shared: dict[tuple[str, str], int]) -> lis
 class RigResult:
     cameras: list[Camera]
     board_poses: dict[str, np.ndarray]  # capture -> board-to-world 4x4
-    residuals: dict[tuple[str, str], np.ndarray]  # (camera, capture) -> (N, 2)
+    residuals: dict[tuple[str, str], np.ndarray]  # (camera, capture) -> (N, 2) observed - projected
+    points: dict[tuple[str, str], np.ndarray]  # (camera, capture) -> (N, 2) the observed pixels
     rms: float
     tree: list[tuple[str, str]]
 
@@ -114,7 +115,7 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
             world = obj[ids] @ Tb[:3, :3].T + Tb[:3, 3]
             K, dist = intrinsics_of(i, intr)
             proj = cv2.projectPoints(world.reshape(-1, 1, 3), ext[i, :3], ext[i, 3:], K, dist)[0].reshape(-1, 2)
-            out.append((proj - px).ravel())
+            out.append((px - proj).ravel())
         return np.concatenate(out)
 
     x0 = np.concatenate([np.concatenate([_rt(cam_world[c]) for c in names[1:]]) if n_cam > 1 else np.zeros(0),
@@ -138,9 +139,10 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
                         xtol=1e-12, ftol=1e-12, max_nfev=200)
     ext, bp, intr = unpack(sol.x)
     r = residual(sol.x).reshape(-1, 2)
-    out_cams, residuals, k = [], {}, 0
-    for c, v, ids, _ in obs:
+    out_cams, residuals, points, k = [], {}, {}, 0
+    for c, v, ids, px in obs:
         residuals[(c, v)] = r[k:k + len(ids)]
+        points[(c, v)] = px
         k += len(ids)
     for i, c in enumerate(names):
         K, dist = intrinsics_of(i, intr)
@@ -149,7 +151,7 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
         rms = float(np.sqrt((np.concatenate(mine) ** 2).sum(1).mean())) if mine else None
         out_cams.append(Camera(c, cams[c].width, cams[c].height, K, np.asarray(dist), T[:3, :3], T[:3, 3], rms_px=rms))
     boards = {v: _T(bp[j, :3], bp[j, 3:]) for v, j in board_index.items()}
-    return RigResult(out_cams, boards, residuals, float(np.sqrt((r**2).sum(1).mean())), tree)
+    return RigResult(out_cams, boards, residuals, points, float(np.sqrt((r**2).sum(1).mean())), tree)
 
 
 def pose_errors(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[float, float]:
