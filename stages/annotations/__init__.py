@@ -46,11 +46,10 @@ def run(ctx: StageContext) -> None:
     unknown = sorted(set(files) - set(takes))
     if unknown:
         raise UserError(f"{files[unknown[0]][0]}: no take {unknown[0]!r} in this recording (takes: {', '.join(takes)})")
-    order = [ext.lower() for ext in p["prefer"]]
+    rank = {ext.lower(): i for i, ext in enumerate(p["prefer"])}
     out: dict[str, dict] = {}
     problems = []
     for take, frames in takes.items():
-        rank = {ext: i for i, ext in enumerate(order)}
         candidates = sorted(files.get(take, []), key=lambda f: rank.get(f.suffix.lower().lstrip("."), len(rank)))
         if not candidates:
             ctx.log.warning("take %s has no annotation file", take)

@@ -20,7 +20,7 @@ def _demo_board_views():
     from calibration.intrinsics import View
     from stages.capture.render import Renderer, sensor
     from stages.capture.studio import make_rig
-    from stages.capture.synthetic import BACKGROUND, SyntheticSpec, _board_mesh, board_poses
+    from stages.capture.synthetic import BACKGROUND, SyntheticSpec, board_mesh, board_poses, place_board
 
     demo = yaml.safe_load((REPO / "datasets" / "demo.yaml").read_text())["params"]
     spec = SyntheticSpec.model_validate(demo["capture"]["synthetic"])
@@ -28,10 +28,10 @@ def _demo_board_views():
     cameras = make_rig(spec.studio, rng)
     board = parse_board(spec.board)
     renderer = Renderer(supersample=spec.supersample)
-    mesh, quad = _board_mesh(renderer, board)
+    mesh, outline = board_mesh(renderer, board)
     images = {c.id: [] for c in cameras}
     for k, T in enumerate(board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)):
-        mesh.vbo.write(np.hstack([quad @ T[:3, :3].T + T[:3, 3], np.tile(-T[:3, 2], (4, 1))]).astype("f4").tobytes())
+        place_board(mesh, outline, T)
         for ci, cam in enumerate(cameras):
             rgb = sensor(renderer.render(cam, [mesh], BACKGROUND), cam, np.random.default_rng([ci, k]),
                          spec.noise_sigma, spec.blur_sigma)

@@ -69,13 +69,14 @@ def mouth_strip(out: Path, session: dict, gt: GroundTruth) -> np.ndarray | None:
         rest = np.nonzero(labels < 0)[0]
         if "<idle>" not in found and len(rest):
             found["<idle>"] = (take, int(rest[len(rest) // 2]))
+    mouths = {take: gt.take(take)["landmarks2d"][:, ci, 48:68] for take in {t for t, _ in found.values()}}
     tiles = []
     for name in label_names:
         if name not in found:
             continue
         take, f = found[name]
         img = cv2.imread(str(out / "frames" / take / cam / f"{f:06d}.png"))
-        pts = gt.take(take)["landmarks2d"][f, ci, 48:68]
+        pts = mouths[take][f]
         c = pts.mean(0)
         half = max(np.ptp(pts[:, 0]) * 0.95, 18)
         x0, y0 = int(c[0] - half), int(c[1] - half * 0.75)

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 from typing import Any, Callable
 
+import cv2
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field
@@ -70,8 +71,6 @@ def board_poses(n: int, tilt_deg: float, rng: np.random.Generator, board: BoardS
         R_face, _ = look_at(centre + facing, centre)  # camera-like frame looking back at the board
         tilt = np.radians(rng.uniform(-tilt_deg, tilt_deg, 2))
         roll = np.radians(rng.uniform(-25, 25))
-        import cv2
-
         R_tilt = cv2.Rodrigues(np.array([tilt[0], tilt[1], roll]))[0]
         R = R_face.T @ R_tilt  # board x, y, z = the viewing frame's axes: z into the board
         T = np.eye(4)
@@ -81,7 +80,9 @@ def board_poses(n: int, tilt_deg: float, rng: np.random.Generator, board: BoardS
     return poses
 
 
-def _board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
+def board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
+    """The printed board (with a white margin) as a textured quad; returns the mesh and its outline in
+    board coordinates, for `place_board`."""
     img = board.image(px_per_m=6000, margin=margin)
     rgb = np.repeat(img[..., None], 3, axis=2)
     w, h = board.size
@@ -90,6 +91,11 @@ def _board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
     faces = np.array([[0, 2, 1], [0, 3, 2]], np.int32)  # facing -z of the board: towards the viewer
     mesh = renderer.mesh(faces, uvs, rgb, Material(ambient=0.55, specular=0.02, shininess=8), 4)
     return mesh, corners
+
+
+def place_board(mesh, outline: np.ndarray, T: np.ndarray) -> None:
+    """Move the board quad to the board-to-world pose T; its normal faces the viewer (-z of the board)."""
+    mesh.vbo.write(np.hstack([outline @ T[:3, :3].T + T[:3, 3], np.tile(-T[:3, 2], (4, 1))]).astype("f4").tobytes())
 
 
 def _head_world(rig: Rig, weights: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -171,16 +177,12 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
             "segments": [s.__dict__ for s in take.segments]}, indent=1))
         _write_annotations(out / "annotations", take, spec.script.fps)
 
-    board_mesh, _ = _board_mesh(renderer, board)
+    sheet, outline = board_mesh(renderer, board)
     poses = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
-    quad = np.array([[-0.015, -0.015, 0], [board.size[0] + 0.015, -0.015, 0],
-                     [board.size[0] + 0.015, board.size[1] + 0.015, 0], [-0.015, board.size[1] + 0.015, 0]])
-    import cv2
-
     for n, T in enumerate(poses):
-        board_mesh.vbo.write(np.hstack([quad @ T[:3, :3].T + T[:3, 3], np.tile(-T[:3, 2], (4, 1))]).astype("f4").tobytes())
+        place_board(sheet, outline, T)
         for ci, cam in enumerate(cameras):
-            ideal = renderer.render(cam, [board_mesh], BACKGROUND)
+            ideal = renderer.render(cam, [sheet], BACKGROUND)
             img = sensor(ideal, cam, np.random.default_rng([seed, ci, 10_000 + n]), spec.noise_sigma, spec.blur_sigma)
             target = out / "calib" / cam.id / f"{n:03d}.png"
             target.parent.mkdir(parents=True, exist_ok=True)
