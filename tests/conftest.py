@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -38,6 +39,13 @@ def shared_dataset(name: str) -> Path:
             pytest.fail(f"{path} is missing: CI must run beside ../shared/datasets")
         pytest.skip(f"{path} not present (the shared datasets sit beside the checkout)")
     return path
+
+
+def ict_landmarks(root: Path) -> list[int]:
+    """ICT-FaceKit's 68 Multi-PIE landmark vertex ids, as its upstream README lists them."""
+    readme = (root / "README.upstream.md").read_text()
+    block = re.search(r"Multi-PIE 68 point facial landmarks indices:\s*\n\s*\n\s*([\d, ]+)", readme).group(1)
+    return [int(x) for x in block.split(",")]
 
 
 @dataclass

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO, facestudio, shared_dataset
+from conftest import REPO, facestudio, ict_landmarks, shared_dataset
 
 
 def _frames(artifact: Path, take: str, cam: str) -> list[Path]:
@@ -215,11 +215,8 @@ def test_synthetic_studio_renders_a_supplied_rig(tmp_path):
     synthetic["studio"]["rings"] = [{"elevation_deg": 0, "azimuths_deg": [0]}]
     synthetic["script"].update(words_per_take=1, expression_takes=[["openmouth"]])
     synthetic["board_captures"] = 2
-    readme = (ict.parent / "README.upstream.md").read_text()
-    import re
-
-    landmarks = [int(x) for x in re.search(r"Multi-PIE 68 point facial landmarks indices:\s*\n\s*\n\s*([\d, ]+)", readme).group(1).split(",")]
-    synthetic["rig"] = {"neutral": "generic_neutral_mesh.obj", "targets": "*.obj", "scale": 0.01, "landmarks": landmarks,
+    synthetic["rig"] = {"neutral": "generic_neutral_mesh.obj", "targets": "*.obj", "scale": 0.01,
+                        "landmarks": ict_landmarks(ict.parent),
                         "offset": [0.0, 0.015, -0.02]}
     path = tmp_path / "ict.yaml"
     path.write_text(yaml.safe_dump(spec))

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO, facestudio, shared_dataset
+from conftest import REPO, facestudio, ict_landmarks, shared_dataset
 
 
 def _tiny_spec_with(tmp_path: Path, sources: dict, facemodel: dict) -> Path:
@@ -42,17 +41,11 @@ def test_procedural_rig_model(tiny):
     assert set(manifest["inputs"]) == {"capture"}
 
 
-def _ict_landmarks(root: Path) -> list[int]:
-    readme = (root / "README.upstream.md").read_text()
-    block = re.search(r"Multi-PIE 68 point facial landmarks indices:\s*\n\s*\n\s*([\d, ]+)", readme).group(1)
-    return [int(x) for x in block.split(",")]
-
-
 def test_ict_facekit_rig_through_the_stage(tiny, tmp_path):
     ict = shared_dataset("ict-facekit")
     spec = _tiny_spec_with(tmp_path, {"rig": str(ict / "FaceXModel")}, {
         "rig_neutral": "generic_neutral_mesh.obj", "rig_targets": "*.obj", "rig_scale": 0.01,
-        "rig_landmarks": _ict_landmarks(ict)})
+        "rig_landmarks": ict_landmarks(ict)})
     summary = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(tiny.store), "--until", "facemodel",
                                     "--json").stdout)
     assert summary["stages"]["capture"]["state"] == "cached"  # the rig source is not capture's business
