@@ -206,7 +206,7 @@ class Renderer:
         raw = np.frombuffer(fbo.read(components=3, alignment=1), dtype=np.uint8).reshape(h, w, 3)
         img = np.flipud(raw).astype(np.float32) / 255.0
         img = cv2.resize(img, (view.width, view.height), interpolation=cv2.INTER_AREA)
-        return cv2.remap(img, view.map_x, view.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return cv2.remap(img, view.map_x, view.map_y, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
 
 
 def sensor(image: np.ndarray, camera: Camera, rng: np.random.Generator, noise_sigma: float, blur_sigma: float) -> np.ndarray:

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Callable
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import cv2
 import numpy as np
@@ -17,6 +18,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field
 
 from calibration.boards import BoardSpec, parse_board
+from calibration.camera import Camera
 from pipeline.errors import UserError
 from stages.annotation_files import Interval, write_eaf, write_textgrid
 from stages.labels import LabelTable
@@ -51,7 +53,9 @@ class SyntheticSpec(BaseModel):
     rig: SuppliedRig | None = None
     studio: RigSpec
     script: ScriptSpec = Field(default_factory=ScriptSpec)
-    board: str = "charuco:5x7:40mm:30mm:DICT_6X6_250"
+    # A fine board that overfills the narrow lenses (more corners per image) with markers at 0.6 of the
+    # square, which leave the corner refinement room (docs/stages/calibrate.md measures both).
+    board: str = "charuco:9x12:25mm:15mm:DICT_4X4_250"
     board_captures: int = 8
     board_tilt_deg: float = 35.0
     noise_sigma: float = 0.006
@@ -96,6 +100,18 @@ def board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
 def place_board(mesh, outline: np.ndarray, T: np.ndarray) -> None:
     """Move the board quad to the board-to-world pose T; its normal faces the viewer (-z of the board)."""
     mesh.vbo.write(np.hstack([outline @ T[:3, :3].T + T[:3, 3], np.tile(-T[:3, 2], (4, 1))]).astype("f4").tobytes())
+
+
+def board_captures(spec: SyntheticSpec, cameras: list[Camera], renderer: Renderer, poses: list[np.ndarray],
+                   seed: int) -> Iterator[tuple[int, Camera, np.ndarray]]:
+    """(capture index, camera, RGB image) of the board at each pose, seen by every camera through its sensor."""
+    board = parse_board(spec.board)
+    sheet, outline = board_mesh(renderer, board)
+    for n, T in enumerate(poses):
+        place_board(sheet, outline, T)
+        for ci, cam in enumerate(cameras):
+            ideal = renderer.render(cam, [sheet], BACKGROUND)
+            yield n, cam, sensor(ideal, cam, np.random.default_rng([seed, ci, 10_000 + n]), spec.noise_sigma, spec.blur_sigma)
 
 
 def _head_world(rig: Rig, weights: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -177,17 +193,12 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
             "segments": [s.__dict__ for s in take.segments]}, indent=1))
         _write_annotations(out / "annotations", take, spec.script.fps)
 
-    sheet, outline = board_mesh(renderer, board)
     poses = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
-    for n, T in enumerate(poses):
-        place_board(sheet, outline, T)
-        for ci, cam in enumerate(cameras):
-            ideal = renderer.render(cam, [sheet], BACKGROUND)
-            img = sensor(ideal, cam, np.random.default_rng([seed, ci, 10_000 + n]), spec.noise_sigma, spec.blur_sigma)
-            target = out / "calib" / cam.id / f"{n:03d}.png"
-            target.parent.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
-            tick("board")
+    for n, cam, img in board_captures(spec, cameras, renderer, poses, seed):
+        target = out / "calib" / cam.id / f"{n:03d}.png"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        tick("board")
     (gt / "board_poses.json").write_text(json.dumps({"board": board.text, "poses": [T.tolist() for T in poses]}))
     session = {"actor": spec.actor, "fps": spec.script.fps, "units": "m", "cameras": [c.id for c in cameras],
                "resolution": [spec.studio.width, spec.studio.height], "board": board.text,
