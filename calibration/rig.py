@@ -9,12 +9,13 @@ too) on all corner observations, with a robust (soft L1) loss.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
+from scipy.linalg import cho_factor, cho_solve
+from scipy.sparse import csr_matrix
 
 from pipeline.errors import UserError
 
@@ -50,6 +51,40 @@ def spanning_tree(cameras: list[str], shared: dict[tuple[str, str], int]) -> lis
         inside.add(best[1])
         edges.append((best[0], best[1]))
     return edges
+
+
+def robust_least_squares(residual: Callable[[np.ndarray], np.ndarray], jacobian: Callable[[np.ndarray], csr_matrix],
+                         x0: np.ndarray, f_scale: float = 1.0, max_iter: int = 100, rtol: float = 1e-10) -> np.ndarray:
+    """Levenberg-Marquardt on the normal equations with a soft-L1 loss (iteratively reweighted).
+
+    A rig has few parameters (hundreds) but many residuals (10^5): the dense normal matrix is small and
+    one Cholesky solve per step beats an iterative sparse solver by two orders of magnitude."""
+    def cost(r: np.ndarray) -> float:
+        return float(2 * (np.sqrt(1 + (r / f_scale) ** 2) - 1).sum())
+
+    x, r = x0.copy(), residual(x0)
+    current, damping = cost(r), 1e-4
+    for _ in range(max_iter):
+        J = jacobian(x)
+        weight = 1 / np.sqrt(1 + (r / f_scale) ** 2)  # the soft-L1 loss's IRLS weight per residual
+        JtW = J.T.multiply(weight).tocsr()
+        A, g = (JtW @ J).toarray(), JtW @ r
+        diag = np.maximum(np.diag(A), 1e-12)
+        while True:
+            step = -cho_solve(cho_factor(A + damping * np.diag(diag)), g)
+            r_new = residual(x + step)
+            new = cost(r_new)
+            if new < current:
+                break
+            damping *= 10
+            if damping > 1e12:
+                return x
+        x, r = x + step, r_new
+        done = current - new <= rtol * current or np.linalg.norm(step) <= rtol * (np.linalg.norm(x) + rtol)
+        current, damping = new, max(damping / 10, 1e-9)
+        if done:
+            break
+    return x
 
 
 @dataclass
@@ -88,13 +123,19 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     cams = {c: results[c].camera for c in names}
     n_cam, n_board = len(names), len(captures)
     cam_index, board_index = {c: i for i, c in enumerate(names)}, {v: i for i, v in enumerate(captures)}
-    free = list(range(len(cams[names[0]].dist))) if free_dist is None else free_dist
+    free = list(range(len(cams[names[0]].dist))) if free_dist is None else list(free_dist)
     n_intr = 4 + len(free) if refine_intrinsics else 0
+    n_ext, n_bp = 6 * (n_cam - 1), 6 * n_board
+    x0 = np.concatenate([np.concatenate([_rt(cam_world[c]) for c in names[1:]]) if n_cam > 1 else np.zeros(0),
+                         np.concatenate([_rt(board_world[v]) for v in captures])])
+    if refine_intrinsics:
+        x0 = np.concatenate([x0, np.concatenate([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist[free]]
+                                                 for c in cams.values()])])
 
     def unpack(x: np.ndarray):
-        ext = np.vstack([np.zeros(6), x[:6 * (n_cam - 1)].reshape(-1, 6)])
-        bp = x[6 * (n_cam - 1):6 * (n_cam - 1) + 6 * n_board].reshape(-1, 6)
-        intr = x[6 * (n_cam - 1) + 6 * n_board:].reshape(n_cam, -1) if refine_intrinsics else None
+        ext = np.vstack([np.zeros(6), x[:n_ext].reshape(-1, 6)])
+        bp = x[n_ext:n_ext + n_bp].reshape(-1, 6)
+        intr = x[n_ext + n_bp:].reshape(n_cam, -1) if refine_intrinsics else None
         return ext, bp, intr
 
     def intrinsics_of(i: int, intr):
@@ -106,39 +147,53 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
         dist[free] = intr[i, 4:]
         return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]), dist
 
-    def residual(x: np.ndarray) -> np.ndarray:
+    rows = np.cumsum([0] + [2 * len(o[2]) for o in obs])
+    # the Jacobian's sparsity never changes: per observation, its camera pose, its board pose, its intrinsics
+    col_blocks = []
+    for c, v, _, _ in obs:
+        i, j = cam_index[c], board_index[v]
+        cols = list(range(n_ext + 6 * j, n_ext + 6 * j + 6))
+        if i > 0:
+            cols = list(range(6 * (i - 1), 6 * i)) + cols
+        if refine_intrinsics:
+            base = n_ext + n_bp + n_intr * i
+            cols += list(range(base, base + n_intr))
+        col_blocks.append(np.array(cols))
+    jac_rows = np.concatenate([np.repeat(np.arange(rows[k], rows[k + 1]), len(col_blocks[k])) for k in range(len(obs))])
+    jac_cols = np.concatenate([np.tile(col_blocks[k], rows[k + 1] - rows[k]) for k in range(len(obs))])
+
+    def project(x: np.ndarray, with_jacobian: bool):
+        """Residuals (observed - projected) and, on request, their Jacobian's non-zeros in jac_rows order.
+        Board-to-camera = camera pose composed with board pose (cv2.composeRT gives the chain rule)."""
         ext, bp, intr = unpack(x)
-        out = []
+        res, vals = [], []
         for c, v, ids, px in obs:
             i, j = cam_index[c], board_index[v]
-            Tb = _T(bp[j, :3], bp[j, 3:])
-            world = obj[ids] @ Tb[:3, :3].T + Tb[:3, 3]
+            rc, tc = ext[i, :3].reshape(3, 1), ext[i, 3:].reshape(3, 1)
+            rb, tb = bp[j, :3].reshape(3, 1), bp[j, 3:].reshape(3, 1)
+            r3, t3, dr3dr1, dr3dt1, dr3dr2, dr3dt2, dt3dr1, dt3dt1, dt3dr2, dt3dt2 = cv2.composeRT(rb, tb, rc, tc)
             K, dist = intrinsics_of(i, intr)
-            proj = cv2.projectPoints(world.reshape(-1, 1, 3), ext[i, :3], ext[i, 3:], K, dist)[0].reshape(-1, 2)
-            out.append((px - proj).ravel())
-        return np.concatenate(out)
+            proj, J = cv2.projectPoints(obj[ids].reshape(-1, 1, 3), r3, t3, K, dist)
+            res.append((px - proj.reshape(-1, 2)).ravel())
+            if not with_jacobian:
+                continue
+            Jr, Jt = J[:, 0:3], J[:, 3:6]
+            blocks = []
+            if i > 0:
+                blocks += [Jr @ dr3dr2 + Jt @ dt3dr2, Jr @ dr3dt2 + Jt @ dt3dt2]
+            blocks += [Jr @ dr3dr1 + Jt @ dt3dr1, Jr @ dr3dt1 + Jt @ dt3dt1]
+            if refine_intrinsics:
+                blocks += [J[:, 6:10], J[:, 10 + np.array(free, int)]]
+            vals.append(-np.hstack(blocks).ravel())  # residual = observed - projected
+        r = np.concatenate(res)
+        return (r, np.concatenate(vals)) if with_jacobian else r
 
-    x0 = np.concatenate([np.concatenate([_rt(cam_world[c]) for c in names[1:]]) if n_cam > 1 else np.zeros(0),
-                         np.concatenate([_rt(board_world[v]) for v in captures])])
-    if refine_intrinsics:
-        x0 = np.concatenate([x0, np.concatenate([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist[free]]
-                                                 for c in cams.values()])])
-    sparsity = lil_matrix((sum(2 * len(o[2]) for o in obs), len(x0)), dtype=int)
-    row = 0
-    for c, v, ids, _ in obs:
-        i, j = cam_index[c], board_index[v]
-        rows = slice(row, row + 2 * len(ids))
-        if i > 0:
-            sparsity[rows, 6 * (i - 1):6 * i] = 1
-        sparsity[rows, 6 * (n_cam - 1) + 6 * j:6 * (n_cam - 1) + 6 * (j + 1)] = 1
-        if refine_intrinsics:
-            base = 6 * (n_cam - 1) + 6 * n_board + n_intr * i
-            sparsity[rows, base:base + n_intr] = 1
-        row += 2 * len(ids)
-    sol = least_squares(residual, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=1.0, x_scale="jac",
-                        xtol=1e-12, ftol=1e-12, max_nfev=200)
-    ext, bp, intr = unpack(sol.x)
-    r = residual(sol.x).reshape(-1, 2)
+    def jacobian(x: np.ndarray):
+        return csr_matrix((project(x, True)[1], (jac_rows, jac_cols)), shape=(rows[-1], len(x)))
+
+    x = robust_least_squares(lambda x: project(x, False), jacobian, x0)
+    ext, bp, intr = unpack(x)
+    r = project(x, False).reshape(-1, 2)
     out_cams, residuals, points, k = [], {}, {}, 0
     for c, v, ids, px in obs:
         residuals[(c, v)] = r[k:k + len(ids)]
@@ -154,18 +209,45 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     return RigResult(out_cams, boards, residuals, points, float(np.sqrt((r**2).sum(1).mean())), tree)
 
 
-def pose_errors(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[float, float]:
-    """Worst rotation (degrees) and camera-centre (mm) error after the rigid alignment of the estimated
-    camera centres to the true ones (Kabsch): the world frame is a choice, not an error."""
+def _alignment(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rotation A and centroids (estimate, truth) of the rigid (Kabsch) alignment of the estimated camera
+    centres to the true ones: the world frame is a choice, not an error."""
     ce = np.array([c.centre for c in estimate])
     cg = np.array([truth[c.id].centre for c in estimate])
     me, mg = ce.mean(0), cg.mean(0)
     U, _, Vt = np.linalg.svd((ce - me).T @ (cg - mg))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    A = Vt.T @ D @ U.T  # estimate frame -> true frame
+    return Vt.T @ D @ U.T, me, mg
+
+
+def pose_errors(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[float, float]:
+    """Worst rotation (degrees) and camera-centre (mm) error after the rigid alignment of the centres."""
+    A, me, mg = _alignment(estimate, truth)
     rot, trans = 0.0, 0.0
-    for c, e, g in zip(estimate, ce, cg):
+    for c in estimate:
         dR = (c.R @ A.T) @ truth[c.id].R.T
         rot = max(rot, float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))))
-        trans = max(trans, float(np.linalg.norm(A @ (e - me) + mg - g) * 1000))
+        trans = max(trans, float(np.linalg.norm(A @ (c.centre - me) + mg - truth[c.id].centre) * 1000))
     return rot, trans
+
+
+def ray_errors(estimate: list[Camera], truth: dict[str, Camera], step: int = 10) -> float:
+    """Worst angle (degrees) between the estimated and the true viewing ray of a pixel, over a pixel grid
+    of every camera, after the same alignment: the error that triangulation and texture projection see.
+    A principal point error that the rotation compensates (they trade off in narrow lenses) cancels here."""
+    A, _, _ = _alignment(estimate, truth)
+    worst = 0.0
+    for c in estimate:
+        u, v = np.meshgrid(np.arange(0, c.width, step, dtype=float), np.arange(0, c.height, step, dtype=float))
+        q = np.stack([u.ravel(), v.ravel()], -1)
+        mine = c.unproject(q) @ c.R @ A.T  # world directions, in the true frame
+        true = truth[c.id].unproject(q) @ truth[c.id].R
+        worst = max(worst, float(np.degrees(np.arccos(np.clip((mine * true).sum(1), -1, 1))).max()))
+    return worst
+
+
+def ground_truth_errors(estimate: list[Camera], truth: dict[str, Camera]) -> dict[str, float]:
+    """The calibrate stage's ground-truth metrics: worst focal (%), rotation (deg), centre (mm), ray (deg)."""
+    rot, trans = pose_errors(estimate, truth)
+    return {"focal_err_pct": float(max(abs(c.K[0, 0] / truth[c.id].K[0, 0] - 1) * 100 for c in estimate)),
+            "rot_err_deg": rot, "trans_err_mm": trans, "ray_err_deg": ray_errors(estimate, truth)}
