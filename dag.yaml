@@ -72,8 +72,8 @@ stages:
     run: stages.calibrate:run
     description: >-
       Board detection (ChArUco or chessboard, sub-pixel), intrinsics per camera (OpenCV, 8 coefficients by
-      default, outlier rejection), joint rig extrinsics (spanning tree + one least-squares over all cameras
-      and board poses), mrcal on the same detections for comparison, exports (OpenCV YAML, COLMAP, mrcal).
+      default, outlier rejection), joint rig extrinsics (spanning tree + one robust Levenberg-Marquardt over all
+      cameras and board poses), mrcal on the same detections for comparison, exports (OpenCV YAML, COLMAP, mrcal).
     inputs: [capture]
     select:
       capture: [session.json, "calib/**", "ground_truth/cameras.json", "ground_truth/board_poses.json"]
@@ -91,3 +91,4 @@ stages:
       - {check: "focal_err_pct < 0.2", severity: warn, optional: true}
       - {check: "rot_err_deg < 0.05", severity: warn, optional: true}
       - {check: "trans_err_mm < 0.5", severity: warn, optional: true}
+      - {check: "ray_err_deg < 0.05", severity: warn, optional: true}

@@ -13,7 +13,10 @@ import numpy as np
 from .camera import Camera
 
 def mrcal_lensmodel(coefficients: int) -> str:
-    """mrcal's OpenCV model holding these coefficients (3 and 4 are 5 with terms fixed at 0; 14 is cut to 12)."""
+    """mrcal's OpenCV model holding these coefficients (3 is 4 with k2 free; 14 is cut to 12): a model with
+    more terms than the solve leaves a coefficient unobservable and mrcal's uncertainty singular."""
+    if coefficients <= 4:
+        return "LENSMODEL_OPENCV4"
     return "LENSMODEL_OPENCV5" if coefficients <= 5 else ("LENSMODEL_OPENCV8" if coefficients <= 8 else "LENSMODEL_OPENCV12")
 
 

@@ -93,14 +93,28 @@ def test_synthetic_rig_against_ground_truth(tiny):
     m = json.loads((art / "manifest.json").read_text())["metrics"]
     print("tiny rig:", {k: round(v, 4) for k, v in m.items()})
     assert m["cameras"] == 6 and m["rms_px"] < 0.2
-    # Regression bounds at what this solver reaches on the tiny preset (12 captures, 320x240, 19 degree
-    # lenses); issue 4's targets (0.2 %, 0.05 deg, 0.5 mm) are not reached yet: see docs/stages/calibrate.md.
-    assert m["focal_err_pct"] < 1.0 and m["rot_err_deg"] < 0.5 and m["trans_err_mm"] < 8.0
+    # The tiny preset has only 12 captures (the demo has 120): bounds at what 12 tilted views can give.
+    assert m["focal_err_pct"] < 0.5 and m["rot_err_deg"] < 0.5 and m["trans_err_mm"] < 2.0 and m["ray_err_deg"] < 0.15
     cameras = json.loads((art / "cameras.json").read_text())["cameras"]
     assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
     blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]
     assert {b["file"] for b in blocks if b["kind"] == "image"} == {"residuals.png", "coverage.png", "rig.png", "crossvalidation.png",
                                                                    "opencv_vs_mrcal.png"}
+
+
+def test_demo_rig_meets_the_ground_truth_targets():
+    """The demo's 12 cameras and 120 board captures (rendered and detected here, without the performance)."""
+    from calibration.pipeline import calibrate
+    from calibration.rig import ground_truth_errors
+    from stages.calibrate.synthetic_rig import rig_captures
+
+    rig = rig_captures(Path(__file__).resolve().parents[1] / "datasets" / "demo.yaml")
+    cal = calibrate(rig.views, rig.sizes, rig.board, rig.coefficients)
+    errors = ground_truth_errors(cal.cameras, {c.id: c for c in rig.cameras})
+    print("demo rig:", {k: round(v, 4) for k, v in errors.items()}, "rms", round(cal.rig.rms, 4))
+    assert cal.rig.rms < 0.1
+    assert errors["focal_err_pct"] < 0.2 and errors["rot_err_deg"] < 0.05 and errors["trans_err_mm"] < 0.5
+    assert errors["ray_err_deg"] < 0.02
 
 
 def _images(tmp_path: Path, n: int) -> list[str]:

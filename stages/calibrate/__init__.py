@@ -22,7 +22,7 @@ def run(ctx: StageContext) -> None:
                                      write_opencv_yaml)
     from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
     from calibration.report import write_backend_difference, write_figures
-    from calibration.rig import pose_errors
+    from calibration.rig import ground_truth_errors
     from stages.ground_truth import ground_truth
 
     p = ctx.params
@@ -52,9 +52,13 @@ def run(ctx: StageContext) -> None:
         focal = float(np.median([r.camera.K[0, 0] for r in cal.intrinsics.values()]))
         try:
             mrcal = calibrate_mrcal(views, board, sizes[cameras[0].id], focal, lensmodel=mrcal_lensmodel(p["coefficients"]))
+            if mrcal.rms > 10 * metrics["rms_px"]:
+                raise UserError(f"mrcal did not converge on these captures (RMS {mrcal.rms:.3g} px against OpenCV's "
+                                f"{metrics['rms_px']:.3g} px)")
         except UserError as exc:
             if p["backend"] == "mrcal":
                 raise
+            mrcal = None
             ctx.log.warning("mrcal comparison failed: %s", exc)
             ctx.report.text(f"The mrcal comparison failed on these captures: {exc}", title="OpenCV versus mrcal")
     if mrcal is not None:
@@ -68,13 +72,12 @@ def run(ctx: StageContext) -> None:
     table = []
     if gt is not None:
         truth = gt.cameras
-        focal_err = max(abs(c.K[0, 0] / truth[c.id].K[0, 0] - 1) * 100 for c in cameras)
-        rot, trans = pose_errors(cameras, truth)
-        metrics.update({"focal_err_pct": float(focal_err), "rot_err_deg": rot, "trans_err_mm": trans})
+        metrics.update(ground_truth_errors(cameras, truth))
         if mrcal is not None and p["backend"] != "mrcal":
-            metrics["mrcal_focal_err_pct"] = float(max(abs(c.K[0, 0] / truth[c.id].K[0, 0] - 1) * 100 for c in mrcal.cameras))
+            theirs = ground_truth_errors(mrcal.cameras, truth)
+            metrics["mrcal_focal_err_pct"] = theirs["focal_err_pct"]
             if mrcal.joint:
-                metrics["mrcal_rot_err_deg"], metrics["mrcal_trans_err_mm"] = pose_errors(mrcal.cameras, truth)
+                metrics.update({f"mrcal_{k}": theirs[k] for k in ("rot_err_deg", "trans_err_mm", "ray_err_deg")})
     for c in cameras:
         res = cal.intrinsics[c.id]
         row = {"camera": c.id, "fx": c.K[0, 0], "fy": c.K[1, 1], "cx": c.K[0, 2], "cy": c.K[1, 2],
