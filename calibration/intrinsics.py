@@ -78,8 +78,9 @@ def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View
         active = [v for v in usable if v.name not in rejected_views]
         objs = [obj_all[v.detection.ids[masks[v.name]]] for v in active]
         imgs = [v.detection.corners[masks[v.name]].astype(np.float32) for v in active]
-        w, h = size
-        K0 = np.array([[max(w, h), 0, (w - 1) / 2], [0, max(w, h), (h - 1) / 2], [0, 0, 1]], float)
+        # Zhang's closed-form focal from the views' homographies: a guess of max(w, h) lets the solve
+        # run off to a wrong minimum with narrow lenses (seen on a demo camera, f = 1150 px at 400 px)
+        K0 = cv2.initCameraMatrix2D(objs, imgs, size)
         flags = FLAGS[coefficients]
         if board.kind == "charuco" or coefficients > 5:
             flags |= cv2.CALIB_USE_INTRINSIC_GUESS

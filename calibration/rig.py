@@ -116,8 +116,9 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     captures = sorted({v for c in names for v in poses[c]})
     board_world = {}
     for v in captures:
-        seen = [c for c in names if v in poses[c]]
-        board_world[v] = np.linalg.inv(cam_world[seen[0]]) @ poses[seen[0]][v]
+        # from the camera that saw most of it: a pose from a few corners at an image edge can be far off
+        best = max((c for c in names if v in poses[c]), key=lambda c: len(observations.get((c, v), ((),))[0]))
+        board_world[v] = np.linalg.inv(cam_world[best]) @ poses[best][v]
     obs = [(c, v, ids, px) for (c, v), (ids, px) in observations.items() if v in board_world and c in cam_world]
     obj = board.object_points()
     cams = {c: results[c].camera for c in names}

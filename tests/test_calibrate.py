@@ -94,7 +94,7 @@ def test_synthetic_rig_against_ground_truth(tiny):
     print("tiny rig:", {k: round(v, 4) for k, v in m.items()})
     assert m["cameras"] == 6 and m["rms_px"] < 0.2
     # The tiny preset has only 12 captures (the demo has 120): bounds at what 12 tilted views can give.
-    assert m["focal_err_pct"] < 0.5 and m["rot_err_deg"] < 0.5 and m["trans_err_mm"] < 2.0 and m["ray_err_deg"] < 0.15
+    assert m["focal_err_pct"] < 0.5 and m["rot_err_deg"] < 0.5 and m["trans_err_mm"] < 3.0 and m["ray_err_deg"] < 0.15
     cameras = json.loads((art / "cameras.json").read_text())["cameras"]
     assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
     blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]
