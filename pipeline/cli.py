@@ -55,20 +55,17 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     workers = args.workers or max(1, (os.cpu_count() or 1))
     observer = RichObserver(console, quiet=args.json)
-    engine = _engine(args, observer)
-    executor = None
-    try:
+    with _engine(args, observer) as engine:
         try:
             executor = make_executor(args.executor, workers, args.scheduler)
         except OSError as exc:
             raise UserError(f"cannot reach the Dask scheduler {args.scheduler}: {exc}") from None
-        with observer:
-            run_id, states = engine.run(until=args.until, force=args.force, executor=executor,
-                                        command=" ".join(["facestudio", *sys.argv[1:]]))
-    finally:
-        if executor is not None:
+        try:
+            with observer:
+                run_id, states = engine.run(until=args.until, force=args.force, executor=executor,
+                                            command=" ".join(["facestudio", *sys.argv[1:]]))
+        finally:
             executor.close()
-        engine.close()
     summary = run_summary(run_id, states)
     if args.json:
         _print_json(summary)
@@ -82,11 +79,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 @command("status")
 def cmd_status(args: argparse.Namespace) -> int:
-    engine = _engine(args)
-    try:
+    with _engine(args) as engine:
         plan = engine.plan()
-    finally:
-        engine.close()
     if args.json:
         _print_json({"dataset": engine.dataset.name, "stages": {s.stage: s.to_json() for s in plan}})
         return 0
@@ -101,14 +95,11 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def _current_manifest(args: argparse.Namespace) -> dict[str, Any]:
-    engine = _engine(args)
-    try:
+    with _engine(args) as engine:
         key = engine.require_current_key(args.stage)
         manifest = engine.store.manifest(args.stage, key)
         assert manifest is not None
         return manifest
-    finally:
-        engine.close()
 
 
 @command("show")
@@ -138,12 +129,9 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_lineage(args: argparse.Namespace) -> int:
     from .lineage import lineage_tree
 
-    engine = _engine(args)
-    try:
+    with _engine(args) as engine:
         key = engine.require_current_key(args.stage)
         tree = lineage_tree(engine.catalog, engine.store, args.stage, key)
-    finally:
-        engine.close()
     if args.json:
         _print_json(tree)
         return 0
@@ -163,23 +151,17 @@ def cmd_lineage(args: argparse.Namespace) -> int:
 def cmd_report(args: argparse.Namespace) -> int:
     from .report import build_site
 
-    engine = _engine(args)
-    try:
+    with _engine(args) as engine:
         index = build_site(engine, Path(args.out))
-    finally:
-        engine.close()
     console.print(f"QA report: {index}")
     return 0
 
 
 @command("qa")
 def cmd_qa(args: argparse.Namespace) -> int:
-    engine = _engine(args)
-    try:
+    with _engine(args) as engine:
         key = engine.require_current_key(args.stage)
         engine.catalog.record_approval(args.stage, key, args.decision, args.note)
-    finally:
-        engine.close()
     console.print(f"{args.decision}d {args.stage} {key}: {args.note}")
     return 0
 

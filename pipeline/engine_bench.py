@@ -42,15 +42,14 @@ def write_toy_project(root: Path, chunks: int = CHUNKS) -> Path:
 
 
 def _run(spec: Path, store: Path, workers: int) -> dict:
-    engine = Engine(load_dataset(spec), ArtifactStore(store))
     executor = make_executor("local", workers, None)
-    try:
-        t0 = time.perf_counter()
-        _, states = engine.run(executor=executor)
-        wall = time.perf_counter() - t0
-    finally:
-        executor.close()
-        engine.close()
+    with Engine(load_dataset(spec), ArtifactStore(store)) as engine:
+        try:
+            t0 = time.perf_counter()
+            _, states = engine.run(executor=executor)
+            wall = time.perf_counter() - t0
+        finally:
+            executor.close()
     return {"wall": wall, "states": {s.stage: s for s in states}}
 
 

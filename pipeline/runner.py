@@ -76,6 +76,12 @@ class Engine:
     def close(self) -> None:
         self.catalog.close()
 
+    def __enter__(self) -> "Engine":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     # --- keys ---
     def code(self, stage: Stage) -> str:
         if stage.name not in self._code:

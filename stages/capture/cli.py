@@ -21,11 +21,8 @@ def export_recording(args: argparse.Namespace) -> int:
     from . import recording_path
 
     dataset = load_dataset(Path(args.dataset))
-    engine = Engine(dataset, ArtifactStore(Path(args.store)))
-    try:
+    with Engine(dataset, ArtifactStore(Path(args.store))) as engine:
         key = engine.require_current_key("capture")
-    finally:
-        engine.close()
     source = recording_path(engine.store.artifact_dir("capture", key))
     if not source.is_dir():
         raise UserError(f"{args.dataset}: capture ingested a real recording; only synthetic recordings can be exported")
