@@ -49,6 +49,12 @@ class IntrinsicResult:
         return float(max(np.linalg.norm(r, axis=1).max() for r in self.residuals.values()))
 
 
+def spans_plane(board: BoardSpec, ids: np.ndarray) -> bool:
+    """Whether the corners `ids` leave one line of the board: collinear points give no homography."""
+    xy = board.object_points()[ids, :2]
+    return len(xy) >= 3 and bool(np.linalg.svd(xy - xy.mean(0), compute_uv=False)[1] > 0.25 * board.square)
+
+
 def check_not_degenerate(camera_id: str, views: list[View], board: BoardSpec) -> None:
     """All views fronto-parallel (homographies close to similarities) leave focal length unobservable."""
     obj = board.object_points()
@@ -66,10 +72,11 @@ def check_not_degenerate(camera_id: str, views: list[View], board: BoardSpec) ->
 
 def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View], board: BoardSpec,
                          coefficients: int = 8, min_views: int = 4, outlier_sigma: float = 4.0) -> IntrinsicResult:
-    usable = [v for v in views if len(v.detection) >= MIN_CORNERS]
+    usable = [v for v in views if len(v.detection) >= MIN_CORNERS and spans_plane(board, v.detection.ids)]
     if len(usable) < min_views:
         raise UserError(f"camera {camera_id}: only {len(usable)} usable board captures (need {min_views}, each with "
-                        f">= {MIN_CORNERS} corners); record more captures with the board filling different parts of the image")
+                        f">= {MIN_CORNERS} corners, not all on one line); record more captures with the board filling "
+                        "different parts of the image")
     check_not_degenerate(camera_id, usable, board)
     obj_all = board.object_points().astype(np.float32)
     masks = {v.name: np.ones(len(v.detection), bool) for v in usable}
@@ -106,7 +113,8 @@ def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View
             if bad.any():
                 masks[v.name][idx[bad]] = False
                 changed = True
-            if masks[v.name].sum() < MIN_CORNERS and v.name not in rejected_views:
+            kept = v.detection.ids[masks[v.name]]
+            if (len(kept) < MIN_CORNERS or not spans_plane(board, kept)) and v.name not in rejected_views:
                 rejected_views.append(v.name)
         if not changed:
             break

@@ -165,3 +165,24 @@ def test_disconnected_rig():
     assert spanning_tree(["a", "b", "c"], {("a", "b"): 5, ("a", "c"): 1, ("b", "c"): 3}) == [("a", "b"), ("b", "c")]
     with pytest.raises(UserError, match="camera c never shares a board capture with a, b"):
         spanning_tree(["a", "b", "c"], {("a", "b"): 5, ("a", "c"): 0, ("b", "c"): 0})
+
+
+def test_a_view_with_its_corners_on_one_line_is_left_out():
+    """A partial detection along one row of the board has no homography (it crashed Zhang's initialisation)."""
+    from calibration.boards import Detection, parse_board
+    from calibration.intrinsics import View, calibrate_intrinsics
+
+    board = parse_board("chessboard:9x6:25mm")
+    obj = board.object_points()
+    K = np.array([[800.0, 0, 319.5], [0, 800.0, 239.5], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    views = []
+    for k in range(8):
+        rvec = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)])
+        tvec = np.array([-0.1, -0.06, 0.6]) + rng.uniform(-0.03, 0.03, 3)
+        px = cv2.projectPoints(obj, rvec, tvec, K, np.zeros(5))[0].reshape(-1, 2) + rng.normal(0, 0.05, (len(obj), 2))
+        ids = np.arange(len(obj)) if k else np.arange(9)  # view 0: the first row only
+        views.append(View(f"{k}", Detection(ids, px[ids])))
+    result = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=4)
+    assert result.views == [f"{k}" for k in range(1, 8)]
+    assert result.camera.K[0, 0] == pytest.approx(800, rel=0.01) and result.rms < 0.1
