@@ -136,7 +136,7 @@ class Mesh:
     """A triangle mesh on the GPU: fixed faces and UVs, positions and normals updated per frame."""
 
     def __init__(self, renderer: "Renderer", faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray,
-                 material: Material, n_vertices: int):
+                 material: Material, n_vertices: int, mipmaps: bool = True):
         ctx = renderer.ctx
         self.faces = faces
         self.material = material
@@ -147,7 +147,12 @@ class Mesh:
                                     index_buffer=self.ibo)
         tex = np.ascontiguousarray(np.flipud(texture_rgb))
         self.texture = ctx.texture((tex.shape[1], tex.shape[0]), 3, tex.tobytes())
-        self.texture.build_mipmaps()
+        if mipmaps:
+            self.texture.build_mipmaps()
+        else:  # anisotropic filtering still integrates over each pixel's footprint, from the full-resolution texels
+            import moderngl
+
+            self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
         self.texture.anisotropy = 16.0
 
     def update(self, vertices: np.ndarray) -> None:
@@ -169,8 +174,8 @@ class Renderer:
         self.fbos: dict[tuple[int, int], object] = {}
 
     def mesh(self, faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray, material: Material,
-             n_vertices: int) -> Mesh:
-        return Mesh(self, faces, uvs, texture_rgb, material, n_vertices)
+             n_vertices: int, mipmaps: bool = True) -> Mesh:
+        return Mesh(self, faces, uvs, texture_rgb, material, n_vertices, mipmaps)
 
     def _fbo(self, w: int, h: int):
         if (w, h) not in self.fbos:

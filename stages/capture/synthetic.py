@@ -93,7 +93,9 @@ def board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
     corners = np.array([[-margin, -margin, 0], [w + margin, -margin, 0], [w + margin, h + margin, 0], [-margin, h + margin, 0]])
     uvs = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)
     faces = np.array([[0, 2, 1], [0, 3, 2]], np.int32)  # facing -z of the board: towards the viewer
-    mesh = renderer.mesh(faces, uvs, rgb, Material(ambient=0.55, specular=0.02, shininess=8), 4)
+    # No mipmaps: sampled from the coarser levels of this non-power-of-two texture, the corners shifted by
+    # some 15 um per view in a direction that changes with the view (docs/stages/calibrate.md)
+    mesh = renderer.mesh(faces, uvs, rgb, Material(ambient=0.55, specular=0.02, shininess=8), 4, mipmaps=False)
     return mesh, corners
 
 
