@@ -1,12 +1,18 @@
-"""The mrcal backend: detections written in mrcal's corners format, solved by the Debian `mrcal`
-package's `mrcal-calibrate-cameras` (all cameras jointly), models read back from its .cameramodel files.
+"""The mrcal backend, two ways to one solve of every camera and board pose:
 
-mrcal wants a full grid per image: each image lists every corner of the W x H grid in row-major
-order; a corner that was not detected carries decimation level `-`, which mrcal ignores.
+- mrcal's Python module (Debian's python3-mrcal, importable by the system interpreter only: it is built
+  against the system numpy), seeded with the OpenCV solution: calibration/mrcal_solve.py runs
+  mrcal.optimize there on the same detections. Any number of cameras; converges from the seed where the
+  tool's own initialisation does not (boards that overfill every view).
+- the `mrcal-calibrate-cameras` tool, where the module is not importable or there is no seed: detections
+  written in its corners format, models read back from its .cameramodel files. mrcal wants a full grid
+  per image: each image lists every corner of the W x H grid in row-major order; a corner that was not
+  detected carries decimation level `-`, which mrcal ignores.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 import shutil
 import subprocess
@@ -14,25 +20,32 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import numpy as np
+
 from pipeline.errors import UserError
 
 from .boards import BoardSpec
 from .camera import Camera
 from .exports import read_cameramodel
 from .intrinsics import View
+from .pipeline import Calibration
 
 TOOL = "mrcal-calibrate-cameras"
+SYSTEM_PYTHON = "/usr/bin/python3"
+SOLVER = Path(__file__).with_name("mrcal_solve.py")
 
 
 @dataclass
 class MrcalResult:
     cameras: list[Camera]
-    rms: float
+    rms: float  # over the inlier corners, of |observed - projected| as OpenCV's RMS (mrcal prints it per coordinate: / sqrt 2)
     worst: float
     outliers: int
     points: int
     log: str
     joint: bool = True  # False: one solve per camera, no extrinsics
+    method: str = TOOL
 
 
 def grid_size(board: BoardSpec) -> tuple[int, int]:
@@ -63,10 +76,38 @@ def write_corners(path: Path, views: dict[str, list[View]], board: BoardSpec) ->
 MAX_CAMERAS = 10  # mrcal-calibrate-cameras refuses more globs than this
 
 
+@functools.cache
+def module_available() -> bool:
+    """Whether the system interpreter imports mrcal (python3-mrcal)."""
+    if not Path(SYSTEM_PYTHON).exists():
+        return False
+    return subprocess.run([SYSTEM_PYTHON, "-c", "import mrcal"], capture_output=True).returncode == 0
+
+
+Seed = tuple[list[Camera], dict[str, np.ndarray]]  # cameras in one world frame, capture -> board-to-world 4x4
+
+
+def seed_from(cal: Calibration) -> Seed:
+    """OpenCV's solution as mrcal's seed: the joint rig's cameras and board poses, or for one camera its
+    intrinsic solve's board poses, the camera at the world origin."""
+    if cal.rig is not None:
+        return cal.rig.cameras, cal.rig.board_poses
+    (res,) = cal.intrinsics.values()
+    boards = {}
+    for name, rvec, tvec in zip(res.views, res.rvecs, res.tvecs):
+        boards[name] = np.eye(4)
+        boards[name][:3, :3], boards[name][:3, 3] = cv2.Rodrigues(rvec)[0], tvec
+    c = res.camera
+    return [Camera(c.id, c.width, c.height, c.K, c.dist, np.eye(3), np.zeros(3))], boards
+
+
 def calibrate_mrcal(views: dict[str, list[View]], board: BoardSpec, size: tuple[int, int], focal_guess: float,
-                    lensmodel: str = "LENSMODEL_OPENCV8") -> MrcalResult:
-    """All cameras in one solve (intrinsics and extrinsics); above the tool's limit of 10 cameras, one
-    solve per camera (intrinsics only: the returned cameras then carry no extrinsics)."""
+                    lensmodel: str = "LENSMODEL_OPENCV8", seed: Seed | None = None) -> MrcalResult:
+    """All cameras in one solve (intrinsics and extrinsics). With a seed and mrcal's module:
+    mrcal.optimize from that seed, the cameras returned in the seed's world frame. Otherwise the tool, and
+    above its limit of 10 cameras one solve per camera (intrinsics only: no extrinsics then)."""
+    if seed is not None and module_available():
+        return _solve_seeded(views, board, lensmodel, *seed)
     if len(views) > MAX_CAMERAS:
         parts = [_solve({c: vs}, board, size, focal_guess, lensmodel) for c, vs in views.items()]
         points = sum(p.points for p in parts)
@@ -74,6 +115,60 @@ def calibrate_mrcal(views: dict[str, list[View]], board: BoardSpec, size: tuple[
         return MrcalResult([p.cameras[0] for p in parts], rms, max(p.worst for p in parts),
                            sum(p.outliers for p in parts), points, "\n".join(p.log for p in parts), joint=False)
     return _solve(views, board, size, focal_guess, lensmodel)
+
+
+def _rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
+
+
+def _solve_seeded(views: dict[str, list[View]], board: BoardSpec, lensmodel: str, seed: list[Camera],
+                  seed_boards: dict[str, np.ndarray]) -> MrcalResult:
+    w, h = grid_size(board)
+    # mrcal's board frame has corner (row i, column j) at (j, i, 0) * spacing; ours is offset to corner 0
+    origin = board.object_points()[0]
+    n_dist = int(lensmodel.rsplit("OPENCV", 1)[1])
+    ref = seed[0]
+    intrinsics = np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *np.pad(c.dist, (0, n_dist))[:n_dist]] for c in seed])
+    extrinsics = np.array([_rt(c.R @ ref.R.T, c.t - c.R @ ref.R.T @ ref.t) for c in seed[1:]]).reshape(-1, 6)
+    captures = sorted(seed_boards)
+    frames = np.array([_rt(ref.R @ seed_boards[n][:3, :3], ref.R @ (seed_boards[n][:3, :3] @ origin + seed_boards[n][:3, 3]) + ref.t)
+                       for n in captures])
+    frame_of = {n: i for i, n in enumerate(captures)}
+    rows = []
+    for ci, cam in enumerate(seed):
+        for v in views[cam.id]:
+            if v.name in frame_of and len(v.detection):
+                grid = np.zeros((h * w, 3))
+                grid[:, 2] = -1.0
+                grid[v.detection.ids, :2] = v.detection.corners
+                grid[v.detection.ids, 2] = 1.0
+                rows.append((frame_of[v.name], ci, grid.reshape(h, w, 3)))
+    rows.sort(key=lambda r: (r[0], r[1]))  # mrcal wants the observations ordered by frame
+    observations = np.array([r[2] for r in rows])
+    indices = np.array([(f, ci, ci - 1) for f, ci, _ in rows], np.int32)
+    with tempfile.TemporaryDirectory(prefix="fs-mrcal-") as tmp:
+        problem, solution = Path(tmp) / "problem.npz", Path(tmp) / "solution.npz"
+        np.savez(problem, intrinsics=intrinsics, extrinsics_rt_fromref=extrinsics, frames_rt_toref=frames,
+                 observations_board=observations, indices_frame_camintrinsics_camextrinsics=indices,
+                 imagersizes=np.array([(c.width, c.height) for c in seed]), lensmodel=lensmodel, spacing=board.square)
+        proc = subprocess.run([SYSTEM_PYTHON, str(SOLVER), str(problem), str(solution)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise UserError(f"mrcal.optimize failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode}")
+        with np.load(solution) as f:
+            out = dict(f)
+    cameras = []
+    for ci, cam in enumerate(seed):
+        fx, fy, cx, cy, *dist = out["intrinsics"][ci]
+        R_ref, t_ref = (np.eye(3), np.zeros(3)) if ci == 0 else (cv2.Rodrigues(out["extrinsics_rt_fromref"][ci - 1][:3])[0],
+                                                                  out["extrinsics_rt_fromref"][ci - 1][3:])
+        cameras.append(Camera(cam.id, cam.width, cam.height, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
+                              np.array(dist), R_ref @ ref.R, R_ref @ ref.t + t_ref))  # back into the seed's world frame
+    inliers = out["weights"] > 0
+    worst = float(np.linalg.norm(out["residuals"], axis=-1)[inliers].max())
+    log = (f"mrcal.optimize ({lensmodel}, seeded from OpenCV): {len(rows)} board observations of {len(captures)} captures, "
+           f"RMS {float(out['rms']):.4f} px, {int(out['outliers'])} outliers, board warp {out['calobject_warp'].round(6).tolist()} m")
+    return MrcalResult(cameras, float(out["rms"]), worst, int(out["outliers"]), int((observations[..., 2] > 0).sum()), log,
+                       joint=True, method="mrcal.optimize")
 
 
 def _solve(views: dict[str, list[View]], board: BoardSpec, size: tuple[int, int], focal_guess: float,
@@ -93,7 +188,7 @@ def _solve(views: dict[str, list[View]], board: BoardSpec, size: tuple[int, int]
             raise UserError(f"{TOOL} failed (exit {proc.returncode}): {log.strip().splitlines()[-1] if log.strip() else ''}")
         models = sorted(Path(tmp).glob("*.cameramodel"))
         cameras = [read_cameramodel(m, cam) for m, cam in zip(models, views)]
-    rms = float(re.findall(r"## RMS error: ([\d.eE+-]+)", log)[-1])
+    rms = float(re.findall(r"## RMS error: ([\d.eE+-]+)", log)[-1]) * 2**0.5
     worst_match = re.search(r"Worst (?:residual \(by measurement\)|reprojection error): ([\d.]+)", log)
     worst = float(worst_match.group(1)) if worst_match else float("nan")
     m = re.search(r"Noutliers: (\d+) out of (\d+)", log)

@@ -22,5 +22,4 @@ params:
         expression_takes: [[smile, sad, disgust], [blowcheeks, openmouth, smile]]
       board_captures: 120  # narrow lenses: the principal point needs many tilted views (docs/stages/calibrate.md)
   calibrate:
-    compare_mrcal: false  # mrcal 2.2's tool does not solve boards that overfill every view (docs/stages/calibrate.md)
     coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable

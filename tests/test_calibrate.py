@@ -43,9 +43,28 @@ def test_eight_coefficients_stereo_and_mrcal(stereo):
     assert summary["stereo"]["rotation_deg"] < 1.0
     mrcal_fx = summary["mrcal"]["fx"][0]
     assert abs(mrcal_fx / left["fx"] - 1) < 0.01  # mrcal agrees on the focal length within 1 %
-    assert summary["mrcal"]["rms_px"] < 0.2  # after its outlier rejection and board-warp fit
+    assert summary["mrcal"]["method"] == "mrcal.optimize"  # seeded with the OpenCV solution
+    assert summary["mrcal"]["rms_px"] / 2**0.5 < 0.15  # per coordinate, as mrcal counts it, after its outlier rejection
     assert (out / "report" / "crossvalidation.png").exists() and (out / "report" / "residuals.png").exists()
     assert (out / "report" / "opencv_vs_mrcal.png").exists()
+
+
+def test_mrcal_tool_and_module_agree_on_the_left_camera():
+    """The mrcal-calibrate-cameras tool (its own initialisation) and mrcal.optimize seeded from OpenCV."""
+    from calibration.boards import parse_board
+    from calibration.mrcal_backend import calibrate_mrcal, seed_from
+    from calibration.pipeline import CameraImages, calibrate, detect_all
+
+    board = parse_board("chessboard:9x6:1m")
+    images = [CameraImages("left", {p.name: p for p in sorted(shared_dataset("opencv-stereo-chessboard").glob("left*.jpg"))})]
+    views, sizes, _ = detect_all(images, board)
+    cal = calibrate(views, sizes, board, 8, 0)
+    tool = calibrate_mrcal(views, board, sizes["left"], float(cal.cameras[0].K[0, 0]), "LENSMODEL_OPENCV8")
+    module = calibrate_mrcal(views, board, sizes["left"], float(cal.cameras[0].K[0, 0]), "LENSMODEL_OPENCV8", seed_from(cal))
+    assert (tool.method, module.method) == ("mrcal-calibrate-cameras", "mrcal.optimize")
+    assert tool.cameras[0].K[0, 0] == pytest.approx(533.85, abs=0.1)  # measured with mrcal 2.2 (the issue's figure)
+    assert module.cameras[0].K[0, 0] == pytest.approx(tool.cameras[0].K[0, 0], rel=0.002)
+    assert module.rms == pytest.approx(tool.rms, rel=0.1) and module.outliers == pytest.approx(tool.outliers, abs=8)
 
 
 def test_exports_round_trip(stereo):
@@ -95,6 +114,9 @@ def test_synthetic_rig_against_ground_truth(tiny):
     assert m["cameras"] == 6 and m["rms_px"] < 0.2
     # The tiny preset has only 12 captures (the demo has 120): bounds at what 12 tilted views can give.
     assert m["focal_err_pct"] < 0.5 and m["rot_err_deg"] < 0.5 and m["trans_err_mm"] < 3.0 and m["ray_err_deg"] < 0.15
+    # mrcal, seeded from that solution, on the same detections: a joint solve of its own, as good
+    assert m["mrcal_rms_px"] < 0.2 and m["mrcal_focal_err_pct"] < 0.5 and m["mrcal_rot_err_deg"] < 0.5
+    assert m["mrcal_trans_err_mm"] < 3.0 and m["mrcal_ray_err_deg"] < 0.15
     cameras = json.loads((art / "cameras.json").read_text())["cameras"]
     assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
     blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]

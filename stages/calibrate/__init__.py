@@ -47,11 +47,11 @@ def run(ctx: StageContext) -> None:
                else cal.intrinsics[cameras[0].id].worst}
     mrcal = None
     if p["backend"] == "mrcal" or p["compare_mrcal"]:
-        from calibration.mrcal_backend import calibrate_mrcal
+        from calibration.mrcal_backend import calibrate_mrcal, seed_from
 
         focal = float(np.median([r.camera.K[0, 0] for r in cal.intrinsics.values()]))
         try:
-            mrcal = calibrate_mrcal(views, board, sizes[cameras[0].id], focal, lensmodel=mrcal_lensmodel(p["coefficients"]))
+            mrcal = calibrate_mrcal(views, board, sizes[cameras[0].id], focal, mrcal_lensmodel(p["coefficients"]), seed_from(cal))
             if mrcal.rms > 10 * metrics["rms_px"]:
                 raise UserError(f"mrcal did not converge on these captures (RMS {mrcal.rms:.3g} px against OpenCV's "
                                 f"{metrics['rms_px']:.3g} px)")
@@ -100,9 +100,9 @@ def run(ctx: StageContext) -> None:
     ctx.report.table(table, title="per camera")
     if mrcal is not None:
         ctx.report.table([{"backend": "opencv + joint rig", "rms px": metrics["rms_px"] if p["backend"] != "mrcal" else cal.rig.rms,
-                           **{k: metrics.get(k) for k in ("focal_err_pct", "rot_err_deg", "trans_err_mm")}},
-                          {"backend": "mrcal", "rms px": mrcal.rms, "outliers": mrcal.outliers,
-                           **{k: metrics.get(f"mrcal_{k}") for k in ("focal_err_pct", "rot_err_deg", "trans_err_mm")}}],
+                           **{k: metrics.get(k) for k in ("focal_err_pct", "rot_err_deg", "trans_err_mm", "ray_err_deg")}},
+                          {"backend": mrcal.method, "rms px": mrcal.rms, "outliers": mrcal.outliers,
+                           **{k: metrics.get(f"mrcal_{k}") for k in ("focal_err_pct", "rot_err_deg", "trans_err_mm", "ray_err_deg")}}],
                          title="OpenCV versus mrcal")
     if any(failed.values()):
         ctx.report.table([{"camera": c, "captures without corners": ", ".join(v)} for c, v in failed.items() if v],

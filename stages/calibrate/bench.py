@@ -14,7 +14,7 @@ REPO = Path(__file__).resolve().parents[2]
 @benchmark("calibrate")
 def calibrate_benchmarks() -> list[Result]:
     from calibration.exports import mrcal_lensmodel
-    from calibration.mrcal_backend import calibrate_mrcal
+    from calibration.mrcal_backend import calibrate_mrcal, seed_from
     from calibration.pipeline import calibrate
     from calibration.rig import ground_truth_errors
     from pipeline.errors import UserError
@@ -36,9 +36,10 @@ def calibrate_benchmarks() -> list[Result]:
     t0 = time.perf_counter()
     size = next(iter(rig.sizes.values()))
     try:
-        m = calibrate_mrcal(rig.views, rig.board, size, float(cal.cameras[0].K[0, 0]), mrcal_lensmodel(rig.coefficients))
+        m = calibrate_mrcal(rig.views, rig.board, size, float(cal.cameras[0].K[0, 0]), mrcal_lensmodel(rig.coefficients),
+                            seed_from(cal))
         errors = ground_truth_errors(m.cameras, truth)
-        details = {"rms_px": m.rms, "converged": m.rms < 10 * cal.rig.rms, "outliers": m.outliers, "joint": m.joint,
+        details = {"method": m.method, "rms_px": m.rms, "converged": m.rms < 10 * cal.rig.rms, "outliers": m.outliers, "joint": m.joint,
                    "focal_err_pct": errors["focal_err_pct"]}
         if m.joint:
             details.update(errors)

@@ -62,10 +62,11 @@ def calibrate_images(args: argparse.Namespace) -> int:
                              "baseline": float(np.linalg.norm(cameras[1].t)),
                              "rotation_deg": float(np.degrees(np.linalg.norm(cameras[1].rvec)))}
     if args.backend == "mrcal" or args.compare_mrcal:
-        from calibration.mrcal_backend import calibrate_mrcal
+        from calibration.mrcal_backend import calibrate_mrcal, seed_from
 
-        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), mrcal_lensmodel(args.coefficients))
-        summary["mrcal"] = {"rms_px": m.rms, "worst_px": m.worst, "outliers": m.outliers, "points": m.points,
+        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), mrcal_lensmodel(args.coefficients),
+                            seed_from(cal))
+        summary["mrcal"] = {"method": m.method, "rms_px": m.rms, "worst_px": m.worst, "outliers": m.outliers, "points": m.points,
                             "fx": [c.K[0, 0] for c in m.cameras]}
         if args.backend == "mrcal":
             cameras = m.cameras
