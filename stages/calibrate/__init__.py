@@ -1,9 +1,10 @@
 """calibrate: intrinsics of every camera and the rig's extrinsics from the synchronised board captures.
 
 Backends (param `backend`): `opencv` (calibrateCamera per camera, then a joint least-squares over all
-cameras and board poses, see calibration/rig.py) and `mrcal` (mrcal-calibrate-cameras on the same
-detections). Artifact: cameras.json (the project's schema), cameras.yaml (OpenCV), colmap/ (a COLMAP
-text model), mrcal/<camera>.cameramodel, detections.json.
+cameras and board poses, see calibration/rig.py) and `mrcal` (mrcal.optimize on the same detections,
+seeded with the OpenCV solution; the mrcal-calibrate-cameras tool where the module is missing).
+Artifact: cameras.json (the project's schema), cameras.yaml (OpenCV), colmap/ (a COLMAP text model),
+mrcal/<camera>.cameramodel, detections.json.
 """
 
 from __future__ import annotations
