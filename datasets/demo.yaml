@@ -20,6 +20,6 @@ params:
         speech_takes: 4
         words_per_take: 6
         expression_takes: [[smile, sad, disgust], [blowcheeks, openmouth, smile]]
-      board_captures: 120  # narrow lenses: the principal point needs many tilted views (docs/stages/calibrate.md)
+      board_captures: 200  # narrow lenses: the principal point needs many tilted views (docs/stages/calibrate.md)
   calibrate:
     coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable

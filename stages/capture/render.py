@@ -136,7 +136,7 @@ class Mesh:
     """A triangle mesh on the GPU: fixed faces and UVs, positions and normals updated per frame."""
 
     def __init__(self, renderer: "Renderer", faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray,
-                 material: Material, n_vertices: int, mipmaps: bool = True):
+                 material: Material, n_vertices: int, anisotropy: float = 16.0):
         ctx = renderer.ctx
         self.faces = faces
         self.material = material
@@ -147,13 +147,8 @@ class Mesh:
                                     index_buffer=self.ibo)
         tex = np.ascontiguousarray(np.flipud(texture_rgb))
         self.texture = ctx.texture((tex.shape[1], tex.shape[0]), 3, tex.tobytes())
-        if mipmaps:
-            self.texture.build_mipmaps()
-        else:  # anisotropic filtering still integrates over each pixel's footprint, from the full-resolution texels
-            import moderngl
-
-            self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
-        self.texture.anisotropy = 16.0
+        self.texture.build_mipmaps()
+        self.texture.anisotropy = anisotropy
 
     def update(self, vertices: np.ndarray) -> None:
         normals = vertex_normals(vertices, self.faces)
@@ -174,8 +169,8 @@ class Renderer:
         self.fbos: dict[tuple[int, int], object] = {}
 
     def mesh(self, faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray, material: Material,
-             n_vertices: int, mipmaps: bool = True) -> Mesh:
-        return Mesh(self, faces, uvs, texture_rgb, material, n_vertices, mipmaps)
+             n_vertices: int, anisotropy: float = 16.0) -> Mesh:
+        return Mesh(self, faces, uvs, texture_rgb, material, n_vertices, anisotropy)
 
     def _fbo(self, w: int, h: int):
         if (w, h) not in self.fbos:

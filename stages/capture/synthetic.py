@@ -86,16 +86,22 @@ def board_poses(n: int, tilt_deg: float, rng: np.random.Generator, board: BoardS
 
 def board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
     """The printed board (with a white margin) as a textured quad; returns the mesh and its outline in
-    board coordinates, for `place_board`."""
+    board coordinates, for `place_board`.
+
+    The texture is padded white to power-of-two sides and sampled trilinearly without anisotropic
+    filtering: the mip levels of a non-power-of-two texture, and Mesa's anisotropic sampling, each moved
+    the detected corners by some 15 um per view (docs/stages/calibrate.md)."""
     img = board.image(px_per_m=6000, margin=margin)
-    rgb = np.repeat(img[..., None], 3, axis=2)
+    h_img, w_img = img.shape
+    canvas = np.full((1 << (h_img - 1).bit_length(), 1 << (w_img - 1).bit_length()), 255, np.uint8)
+    canvas[:h_img, :w_img] = img
+    rgb = np.repeat(canvas[..., None], 3, axis=2)
+    u1, v0 = w_img / canvas.shape[1], 1 - h_img / canvas.shape[0]  # v runs up the image (the texture is flipped)
     w, h = board.size
     corners = np.array([[-margin, -margin, 0], [w + margin, -margin, 0], [w + margin, h + margin, 0], [-margin, h + margin, 0]])
-    uvs = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], float)
+    uvs = np.array([[0, 1], [u1, 1], [u1, v0], [0, v0]], float)
     faces = np.array([[0, 2, 1], [0, 3, 2]], np.int32)  # facing -z of the board: towards the viewer
-    # No mipmaps: sampled from the coarser levels of this non-power-of-two texture, the corners shifted by
-    # some 15 um per view in a direction that changes with the view (docs/stages/calibrate.md)
-    mesh = renderer.mesh(faces, uvs, rgb, Material(ambient=0.55, specular=0.02, shininess=8), 4, mipmaps=False)
+    mesh = renderer.mesh(faces, uvs, rgb, Material(ambient=0.55, specular=0.02, shininess=8), 4, anisotropy=1.0)
     return mesh, corners
 
 
