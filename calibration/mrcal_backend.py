@@ -81,7 +81,7 @@ def module_available() -> bool:
     """Whether the system interpreter imports mrcal (python3-mrcal)."""
     if not Path(SYSTEM_PYTHON).exists():
         return False
-    return subprocess.run([SYSTEM_PYTHON, "-c", "import mrcal"], capture_output=True).returncode == 0
+    return subprocess.run([SYSTEM_PYTHON, "-c", "import mrcal"], capture_output=True, check=False).returncode == 0
 
 
 Seed = tuple[list[Camera], dict[str, np.ndarray]]  # cameras in one world frame, capture -> board-to-world 4x4
@@ -127,46 +127,45 @@ def _solve_seeded(views: dict[str, list[View]], board: BoardSpec, lensmodel: str
     # mrcal's board frame has corner (row i, column j) at (j, i, 0) * spacing; ours is offset to corner 0
     origin = board.object_points()[0]
     n_dist = int(lensmodel.rsplit("OPENCV", 1)[1])
-    ref = seed[0]
-    intrinsics = np.array([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *np.pad(c.dist, (0, n_dist))[:n_dist]] for c in seed])
+    ref = seed[0]  # mrcal's reference frame is its first camera
+    intrinsics = np.array([[*c.K[[0, 1, 0, 1], [0, 1, 2, 2]], *np.pad(c.dist, (0, n_dist))[:n_dist]] for c in seed])
     extrinsics = np.array([_rt(c.R @ ref.R.T, c.t - c.R @ ref.R.T @ ref.t) for c in seed[1:]]).reshape(-1, 6)
-    captures = sorted(seed_boards)
+    seen = [(ci, v) for ci, c in enumerate(seed) for v in views[c.id] if v.name in seed_boards and len(v.detection)]
+    captures = sorted({v.name for _, v in seen})
+    frame_of = {n: i for i, n in enumerate(captures)}
     frames = np.array([_rt(ref.R @ seed_boards[n][:3, :3], ref.R @ (seed_boards[n][:3, :3] @ origin + seed_boards[n][:3, 3]) + ref.t)
                        for n in captures])
-    frame_of = {n: i for i, n in enumerate(captures)}
-    rows = []
-    for ci, cam in enumerate(seed):
-        for v in views[cam.id]:
-            if v.name in frame_of and len(v.detection):
-                grid = np.zeros((h * w, 3))
-                grid[:, 2] = -1.0
-                grid[v.detection.ids, :2] = v.detection.corners
-                grid[v.detection.ids, 2] = 1.0
-                rows.append((frame_of[v.name], ci, grid.reshape(h, w, 3)))
-    rows.sort(key=lambda r: (r[0], r[1]))  # mrcal wants the observations ordered by frame
-    observations = np.array([r[2] for r in rows])
-    indices = np.array([(f, ci, ci - 1) for f, ci, _ in rows], np.int32)
+    seen.sort(key=lambda o: (frame_of[o[1].name], o[0]))  # mrcal wants the observations ordered by frame
+    observations = np.zeros((len(seen), h * w, 3))
+    observations[..., 2] = -1.0  # not detected: mrcal skips weights < 0
+    for k, (_, v) in enumerate(seen):
+        observations[k, v.detection.ids, :2] = v.detection.corners
+        observations[k, v.detection.ids, 2] = 1.0
+    indices = np.array([(frame_of[v.name], ci, ci - 1) for ci, v in seen], np.int32)
     with tempfile.TemporaryDirectory(prefix="fs-mrcal-") as tmp:
         problem, solution = Path(tmp) / "problem.npz", Path(tmp) / "solution.npz"
         np.savez(problem, intrinsics=intrinsics, extrinsics_rt_fromref=extrinsics, frames_rt_toref=frames,
-                 observations_board=observations, indices_frame_camintrinsics_camextrinsics=indices,
+                 observations_board=observations.reshape(-1, h, w, 3), indices_frame_camintrinsics_camextrinsics=indices,
                  imagersizes=np.array([(c.width, c.height) for c in seed]), lensmodel=lensmodel, spacing=board.square)
-        proc = subprocess.run([SYSTEM_PYTHON, str(SOLVER), str(problem), str(solution)], capture_output=True, text=True)
+        proc = subprocess.run([SYSTEM_PYTHON, str(SOLVER), str(problem), str(solution)], capture_output=True, text=True,
+                              check=False)
         if proc.returncode != 0:
-            raise UserError(f"mrcal.optimize failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else proc.returncode}")
+            last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
+            raise UserError(f"mrcal.optimize failed: {last}")
         with np.load(solution) as f:
             out = dict(f)
     cameras = []
     for ci, cam in enumerate(seed):
         fx, fy, cx, cy, *dist = out["intrinsics"][ci]
-        R_ref, t_ref = (np.eye(3), np.zeros(3)) if ci == 0 else (cv2.Rodrigues(out["extrinsics_rt_fromref"][ci - 1][:3])[0],
-                                                                  out["extrinsics_rt_fromref"][ci - 1][3:])
+        rt = out["extrinsics_rt_fromref"][ci - 1] if ci else np.zeros(6)
+        R_ref = cv2.Rodrigues(rt[:3])[0]
         cameras.append(Camera(cam.id, cam.width, cam.height, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
-                              np.array(dist), R_ref @ ref.R, R_ref @ ref.t + t_ref))  # back into the seed's world frame
+                              np.array(dist), R_ref @ ref.R, R_ref @ ref.t + rt[3:]))  # back into the seed's world frame
     inliers = out["weights"] > 0
     worst = float(np.linalg.norm(out["residuals"], axis=-1)[inliers].max())
-    log = (f"mrcal.optimize ({lensmodel}, seeded from OpenCV): {len(rows)} board observations of {len(captures)} captures, "
-           f"RMS {float(out['rms']):.4f} px, {int(out['outliers'])} outliers, board warp {out['calobject_warp'].round(6).tolist()} m")
+    log = (f"mrcal.optimize ({lensmodel}, seeded from OpenCV): {len(seen)} board observations of {len(captures)} "
+           f"captures, RMS {float(out['rms']):.4f} px, {int(out['outliers'])} outliers, "
+           f"board warp {out['calobject_warp'].round(6).tolist()} m")
     return MrcalResult(cameras, float(out["rms"]), worst, int(out["outliers"]), int((observations[..., 2] > 0).sum()), log,
                        joint=True, method="mrcal.optimize")
 
