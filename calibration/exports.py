@@ -10,6 +10,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from pipeline.errors import UserError
+
 from .camera import Camera
 
 def mrcal_lensmodel(coefficients: int) -> str:
@@ -127,9 +129,20 @@ def write_cameramodel(path: Path, camera: Camera) -> None:
                     f"    'imagersize': [ {camera.width}, {camera.height} ],\n}}\n")
 
 
+# mrcal's lens models that are OpenCV's (the coefficients in OpenCV's order), and their coefficient counts
+OPENCV_LENSMODELS = {"LENSMODEL_PINHOLE": 0, "LENSMODEL_OPENCV4": 4, "LENSMODEL_OPENCV5": 5, "LENSMODEL_OPENCV8": 8,
+                     "LENSMODEL_OPENCV12": 12}
+
+
 def read_cameramodel(path: Path, camera_id: str | None = None) -> Camera:
+    """A .cameramodel of one of mrcal's OpenCV-compatible lens models; mrcal's own models (splined,
+    CAHVOR, ...) are refused by name: the project's Camera projects with OpenCV's model only."""
     text = "\n".join(ln for ln in path.read_text().splitlines() if not ln.lstrip().startswith("#"))
     d = ast.literal_eval(text)
+    model = d.get("lensmodel", "")
+    if model not in OPENCV_LENSMODELS or len(d["intrinsics"]) != 4 + OPENCV_LENSMODELS[model]:
+        raise UserError(f"{path}: lens model {model!r} with {len(d['intrinsics'])} intrinsics is not one of "
+                        f"{', '.join(OPENCV_LENSMODELS)}; convert it with mrcal-convert-lensmodel --to LENSMODEL_OPENCV8")
     fx, fy, cx, cy, *dist = d["intrinsics"]
     ext = np.array(d.get("extrinsics", [0, 0, 0, 0, 0, 0]), float)
     R = cv2.Rodrigues(ext[:3].reshape(3, 1))[0]

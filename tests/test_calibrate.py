@@ -208,3 +208,18 @@ def test_a_view_with_its_corners_on_one_line_is_left_out():
     result = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=4)
     assert result.views == [f"{k}" for k in range(1, 8)]
     assert result.camera.K[0, 0] == pytest.approx(800, rel=0.01) and result.rms < 0.1
+
+
+def test_a_cameramodel_of_mrcals_own_lens_models_is_refused_by_name(tmp_path):
+    from calibration.exports import read_cameramodel
+    from pipeline.errors import UserError
+
+    model = tmp_path / "cam.cameramodel"
+    model.write_text("{'lensmodel': 'LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=100',\n"
+                     f" 'intrinsics': [{', '.join(['1.0'] * (4 + 2 * 16 * 12))}], 'imagersize': [640, 480]}}\n")
+    with pytest.raises(UserError, match="lens model 'LENSMODEL_SPLINED_STEREOGRAPHIC.*mrcal-convert-lensmodel"):
+        read_cameramodel(model)
+    model.write_text("{'lensmodel': 'LENSMODEL_OPENCV4', 'intrinsics': [500, 500, 320, 240, 0.1, 0, 0, 0],"
+                     " 'imagersize': [640, 480]}\n")
+    cam = read_cameramodel(model, "c")
+    assert cam.K[0, 0] == 500 and cam.dist.tolist() == [0.1, 0, 0, 0] and (cam.width, cam.height) == (640, 480)
