@@ -18,8 +18,6 @@ params:
         words_per_take: 3
         expression_takes: [[smile]]
         rest_frames: [3, 6]
-      board_captures: 12
-      # the coarse board, whole in most views: mrcal 2.2's tool solves those (the demo's fine board defeats it)
-      board: charuco:5x7:40mm:30mm:DICT_6X6_250
+      board_captures: 24  # of the demo's fine board: a regression check, not a calibration to trust (the demo has 200)
   calibrate:
     coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable

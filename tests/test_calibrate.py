@@ -112,11 +112,12 @@ def test_synthetic_rig_against_ground_truth(tiny):
     m = json.loads((art / "manifest.json").read_text())["metrics"]
     print("tiny rig:", {k: round(v, 4) for k, v in m.items()})
     assert m["cameras"] == 6 and m["rms_px"] < 0.2
-    # The tiny preset has only 12 captures (the demo has 120): bounds at what 12 tilted views can give.
-    assert m["focal_err_pct"] < 0.5 and m["rot_err_deg"] < 0.5 and m["trans_err_mm"] < 3.0 and m["ray_err_deg"] < 0.15
+    # The tiny preset has 24 captures (the demo has 200): bounds at 1.5x the worst of four draws of its
+    # protocol (focal 0.08 %, rotation 0.24 deg, centres 0.51 mm, rays 0.035 deg; docs/stages/calibrate.md)
+    assert m["focal_err_pct"] < 0.2 and m["rot_err_deg"] < 0.4 and m["trans_err_mm"] < 0.8 and m["ray_err_deg"] < 0.06
     # mrcal, seeded from that solution, on the same detections: a joint solve of its own, as good
-    assert m["mrcal_rms_px"] < 0.2 and m["mrcal_focal_err_pct"] < 0.5 and m["mrcal_rot_err_deg"] < 0.5
-    assert m["mrcal_trans_err_mm"] < 3.0 and m["mrcal_ray_err_deg"] < 0.15
+    assert m["mrcal_rms_px"] < 0.1 and m["mrcal_focal_err_pct"] < 0.2 and m["mrcal_rot_err_deg"] < 0.4
+    assert m["mrcal_trans_err_mm"] < 0.8 and m["mrcal_ray_err_deg"] < 0.06
     cameras = json.loads((art / "cameras.json").read_text())["cameras"]
     assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
     blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]

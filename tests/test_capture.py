@@ -22,7 +22,7 @@ def test_tiny_preset_size_and_metrics(tiny):
     m = json.loads((tiny.artifact("capture") / "manifest.json").read_text())["metrics"]
     assert m["cameras"] == 6
     assert 0 < m["frames"] < 100
-    assert m["board_captures"] == 12
+    assert m["board_captures"] == 24
     assert m["board_gt_rms_px"] < 0.3  # OpenCV's ChArUco corners against the projected ground truth
     session = json.loads((tiny.artifact("capture") / "session.json").read_text())
     assert sum(session["takes"].values()) == m["frames"]
