@@ -36,6 +36,7 @@ class IntrinsicResult:
     tvecs: list[np.ndarray]
     residuals: dict[str, np.ndarray]  # view -> (N, 2) observed - projected, inliers only
     points: dict[str, np.ndarray]  # view -> (N, 2) the observed pixels those residuals belong to
+    inliers: dict[str, np.ndarray]  # view -> boolean mask over its detection: the corners kept
     rejected_views: list[str]
     rejected_points: int
 
@@ -120,6 +121,7 @@ def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View
             break
     camera = Camera(camera_id, size[0], size[1], K, dist)
     result = IntrinsicResult(camera, [v.name for v in active], [r.ravel() for r in rvecs], [t.ravel() for t in tvecs],
-                             residuals, points, rejected_views, int(sum((~m).sum() for m in masks.values())))
+                             residuals, points, {v.name: masks[v.name] for v in active}, rejected_views,
+                             int(sum((~m).sum() for m in masks.values())))
     camera.rms_px = result.rms
     return result

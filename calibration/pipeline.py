@@ -71,10 +71,10 @@ def calibrate(views: dict[str, list[View]], sizes: dict[str, tuple[int, int]], b
     if joint and len(views) > 1:
         observations = {}
         for c, res in intrinsics.items():
-            used = set(res.views)
             for v in views[c]:
-                if v.name in used:
-                    observations[(c, v.name)] = (v.detection.ids, v.detection.corners)
+                if v.name in res.inliers:  # the corners the intrinsic solve kept: its outliers stay out
+                    keep = res.inliers[v.name]
+                    observations[(c, v.name)] = (v.detection.ids[keep], v.detection.corners[keep])
         rig = calibrate_rig(intrinsics, observations, board, refine_intrinsics=refine_intrinsics,
                             free_dist={3: [0, 2, 3], 4: [0, 1, 2, 3]}.get(coefficients))
     return Calibration(board, sizes, views, intrinsics, rig)
