@@ -1,5 +1,6 @@
-"""Calibration figures: residual vectors over the image, corner coverage, the rig in 3-D, and the
-cross-validation difference between two halves of the captures."""
+"""Calibration figures: residual vectors over the image, corner coverage, the rig in 3-D, the
+cross-validation difference between two halves of the captures, and (synthetic recordings) the
+ray error against the ground truth over every image."""
 
 from __future__ import annotations
 
@@ -40,6 +41,25 @@ def write_backend_difference(report: Report, opencv: list, mrcal: list) -> None:
     fig.tight_layout()
     report.image("opencv_vs_mrcal.png", fig, "Projection difference between the OpenCV and the mrcal intrinsics over the image.")
     plt.close(fig)
+
+
+def write_ground_truth_rays(report: Report, cal: Calibration, cameras: list, truth: dict) -> None:
+    """Per camera, the angle between the published (`cameras`) and the true pixel ray over the image, degrees."""
+    from .rig import ray_error_maps
+
+    step = 10
+    maps = ray_error_maps(cameras, truth, step)
+    top = max(m.max() for m in maps.values())
+
+    def draw(ax, c: str, size: tuple[int, int]) -> None:
+        im = ax.imshow(maps[c], extent=(-step / 2, size[0] - step / 2, size[1] - step / 2, -step / 2), cmap="magma",
+                       vmin=0, vmax=top)
+        ax.set_title(f"{c}: max {maps[c].max():.4f} deg", fontsize=8)
+        ax.figure.colorbar(im, ax=ax, fraction=0.04)
+
+    _per_camera(report, cal, "ray_errors.png", "Ground truth: the angle between each pixel's calibrated and true viewing "
+                "ray (degrees, one colour scale for all cameras) after aligning the camera centres to the true ones; "
+                "a level common to every camera is that alignment's share. ray_err_deg is the largest.", draw)
 
 
 def _residual_field(cal: Calibration) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:

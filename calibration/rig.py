@@ -232,19 +232,25 @@ def pose_errors(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[float
     return rot, trans
 
 
-def ray_errors(estimate: list[Camera], truth: dict[str, Camera], step: int = 10) -> float:
-    """Worst angle (degrees) between the estimated and the true viewing ray of a pixel, over a pixel grid
-    of every camera, after the same alignment: the error that triangulation and texture projection see.
-    A principal point error that the rotation compensates (they trade off in narrow lenses) cancels here."""
+def ray_error_maps(estimate: list[Camera], truth: dict[str, Camera], step: int = 10) -> dict[str, np.ndarray]:
+    """Per camera, the angle (degrees) between the estimated and the true viewing ray of each pixel of a
+    grid with `step` pixels spacing, after the same alignment: the error that triangulation and texture
+    projection see. A principal point error that the rotation compensates (they trade off in narrow
+    lenses) cancels here."""
     A, _, _ = _alignment(estimate, truth)
-    worst = 0.0
+    maps = {}
     for c in estimate:
         u, v = np.meshgrid(np.arange(0, c.width, step, dtype=float), np.arange(0, c.height, step, dtype=float))
         q = np.stack([u.ravel(), v.ravel()], -1)
         mine = c.unproject(q) @ c.R @ A.T  # world directions, in the true frame
         true = truth[c.id].unproject(q) @ truth[c.id].R
-        worst = max(worst, float(np.degrees(np.arccos(np.clip((mine * true).sum(1), -1, 1))).max()))
-    return worst
+        maps[c.id] = np.degrees(np.arccos(np.clip((mine * true).sum(1), -1, 1))).reshape(u.shape)
+    return maps
+
+
+def ray_errors(estimate: list[Camera], truth: dict[str, Camera], step: int = 10) -> float:
+    """The worst of `ray_error_maps` over every camera."""
+    return float(max(m.max() for m in ray_error_maps(estimate, truth, step).values()))
 
 
 def ground_truth_errors(estimate: list[Camera], truth: dict[str, Camera]) -> dict[str, float]:

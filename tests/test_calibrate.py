@@ -122,7 +122,7 @@ def test_synthetic_rig_against_ground_truth(tiny):
     assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
     blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]
     assert {b["file"] for b in blocks if b["kind"] == "image"} == {"residuals.png", "coverage.png", "rig.png", "crossvalidation.png",
-                                                                   "opencv_vs_mrcal.png"}
+                                                                   "opencv_vs_mrcal.png", "ray_errors.png"}
 
 
 def test_demo_rig_meets_the_ground_truth_targets():

@@ -22,7 +22,7 @@ def run(ctx: StageContext) -> None:
     from calibration.exports import (mrcal_lensmodel, write_cameramodel, write_cameras_json, write_colmap,
                                      write_opencv_yaml)
     from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
-    from calibration.report import write_backend_difference, write_figures
+    from calibration.report import write_backend_difference, write_figures, write_ground_truth_rays
     from calibration.rig import ground_truth_errors
     from stages.ground_truth import ground_truth
 
@@ -109,5 +109,7 @@ def run(ctx: StageContext) -> None:
         ctx.report.table([{"camera": c, "captures without corners": ", ".join(v)} for c, v in failed.items() if v],
                          title="captures where the board was not found")
     write_figures(ctx.report, cal, crossval)
+    if gt is not None:
+        write_ground_truth_rays(ctx.report, cal, cameras, gt.cameras)
     if mrcal is not None:
         write_backend_difference(ctx.report, cal.cameras, mrcal.cameras)
