@@ -49,8 +49,9 @@ def test_eight_coefficients_stereo_and_mrcal(stereo):
     assert (out / "report" / "opencv_vs_mrcal.png").exists()
 
 
-def test_mrcal_tool_and_module_agree_on_the_left_camera():
+def test_mrcal_tool_and_module_agree_on_the_left_camera(monkeypatch):
     """The mrcal-calibrate-cameras tool (its own initialisation) and mrcal.optimize seeded from OpenCV."""
+    from calibration import mrcal_backend
     from calibration.boards import parse_board
     from calibration.mrcal_backend import calibrate_mrcal, seed_from
     from calibration.pipeline import CameraImages, calibrate, detect_all
@@ -65,6 +66,9 @@ def test_mrcal_tool_and_module_agree_on_the_left_camera():
     assert tool.cameras[0].K[0, 0] == pytest.approx(533.85, abs=0.1)  # measured with mrcal 2.2 (the issue's figure)
     assert module.cameras[0].K[0, 0] == pytest.approx(tool.cameras[0].K[0, 0], rel=0.002)
     assert module.rms == pytest.approx(tool.rms, rel=0.1) and module.outliers == pytest.approx(tool.outliers, abs=8)
+    monkeypatch.setattr(mrcal_backend, "module_available", lambda: False)  # no python3-mrcal: the seed is unused
+    fallback = calibrate_mrcal(views, board, sizes["left"], float(cal.cameras[0].K[0, 0]), "LENSMODEL_OPENCV8", seed_from(cal))
+    assert fallback.method == "mrcal-calibrate-cameras" and fallback.cameras[0].K[0, 0] == pytest.approx(533.85, abs=0.1)
 
 
 def test_exports_round_trip(stereo):
