@@ -121,7 +121,8 @@ def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View
             break
     camera = Camera(camera_id, size[0], size[1], K, dist)
     result = IntrinsicResult(camera, [v.name for v in active], [r.ravel() for r in rvecs], [t.ravel() for t in tvecs],
-                             residuals, points, {v.name: masks[v.name] for v in active}, rejected_views,
+                             residuals, points, {v.name: masks[v.name] for v in active if v.name not in rejected_views},
+                             rejected_views,
                              int(sum((~m).sum() for m in masks.values())))
     camera.rms_px = result.rms
     return result

@@ -113,7 +113,7 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
         rvecs = np.array([_rt(E)[:3] for E in estimates])
         tvecs = np.array([E[:3, 3] for E in estimates])
         cam_world[child] = _T(np.median(rvecs, 0), np.median(tvecs, 0))
-    captures = sorted({v for c in names for v in poses[c]})
+    captures = sorted({v for c, v in observations if c in poses and v in poses[c]})  # board poses with corners
     board_world = {}
     for v in captures:
         # from the camera that saw most of it: a pose from a few corners at an image edge can be far off
