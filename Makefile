@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-APT_PACKAGES := mrcal libegl1 libgl1-mesa-dri chromium chromium-driver
+APT_PACKAGES := mrcal python3-mrcal libegl1 libgl1-mesa-dri chromium chromium-driver
 DATASET ?= datasets/demo.yaml
 
 .PHONY: setup system-packages demo test bench report clean
