@@ -15,6 +15,19 @@ import numpy as np
 MODELS = {5: "opencv5", 8: "opencv8", 12: "opencv12", 14: "opencv14"}
 
 
+def pose_from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    """The 4x4 rigid transform of an axis-angle rotation and a translation (OpenCV's rvec, tvec)."""
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))[0]
+    T[:3, 3] = np.asarray(tvec, float).ravel()
+    return T
+
+
+def rt_from_pose(T: np.ndarray) -> np.ndarray:
+    """(rvec, tvec) of a 4x4 rigid transform, as one 6-vector."""
+    return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])
+
+
 @dataclass
 class Camera:
     id: str
@@ -38,6 +51,11 @@ class Camera:
     @property
     def rvec(self) -> np.ndarray:
         return cv2.Rodrigues(self.R)[0].ravel()
+
+    @property
+    def pose(self) -> np.ndarray:
+        """World-to-camera as a 4x4 transform."""
+        return pose_from_rt(self.rvec, self.t)
 
     def to_json(self) -> dict:
         out = {"id": self.id, "width": self.width, "height": self.height, "model": self.model,

@@ -20,13 +20,12 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from pipeline.errors import UserError
 
 from .boards import BoardSpec
-from .camera import Camera
+from .camera import Camera, pose_from_rt, rt_from_pose
 from .exports import read_cameramodel
 from .intrinsics import View
 from .pipeline import Calibration
@@ -93,10 +92,7 @@ def seed_from(cal: Calibration) -> Seed:
     if cal.rig is not None:
         return cal.rig.cameras, cal.rig.board_poses
     (res,) = cal.intrinsics.values()
-    boards = {}
-    for name, rvec, tvec in zip(res.views, res.rvecs, res.tvecs):
-        boards[name] = np.eye(4)
-        boards[name][:3, :3], boards[name][:3, 3] = cv2.Rodrigues(rvec)[0], tvec
+    boards = {name: pose_from_rt(rvec, tvec) for name, rvec, tvec in zip(res.views, res.rvecs, res.tvecs)}
     c = res.camera
     return [Camera(c.id, c.width, c.height, c.K, c.dist, np.eye(3), np.zeros(3))], boards
 
@@ -117,24 +113,19 @@ def calibrate_mrcal(views: dict[str, list[View]], board: BoardSpec, size: tuple[
     return _solve(views, board, size, focal_guess, lensmodel)
 
 
-def _rt(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    return np.concatenate([cv2.Rodrigues(R)[0].ravel(), t])
-
-
 def _solve_seeded(views: dict[str, list[View]], board: BoardSpec, lensmodel: str, seed: list[Camera],
                   seed_boards: dict[str, np.ndarray]) -> MrcalResult:
     w, h = grid_size(board)
     # mrcal's board frame has corner (row i, column j) at (j, i, 0) * spacing; ours is offset to corner 0
-    origin = board.object_points()[0]
+    board_from_mrcal = pose_from_rt(np.zeros(3), board.object_points()[0])
     n_dist = int(lensmodel.rsplit("OPENCV", 1)[1])
-    ref = seed[0]  # mrcal's reference frame is its first camera
+    ref = seed[0].pose  # mrcal's reference frame is its first camera
     intrinsics = np.array([[*c.K[[0, 1, 0, 1], [0, 1, 2, 2]], *np.pad(c.dist, (0, n_dist))[:n_dist]] for c in seed])
-    extrinsics = np.array([_rt(c.R @ ref.R.T, c.t - c.R @ ref.R.T @ ref.t) for c in seed[1:]]).reshape(-1, 6)
+    extrinsics = np.array([rt_from_pose(c.pose @ np.linalg.inv(ref)) for c in seed[1:]]).reshape(-1, 6)
     seen = [(ci, v) for ci, c in enumerate(seed) for v in views[c.id] if v.name in seed_boards and len(v.detection)]
     captures = sorted({v.name for _, v in seen})
     frame_of = {n: i for i, n in enumerate(captures)}
-    frames = np.array([_rt(ref.R @ seed_boards[n][:3, :3], ref.R @ (seed_boards[n][:3, :3] @ origin + seed_boards[n][:3, 3]) + ref.t)
-                       for n in captures])
+    frames = np.array([rt_from_pose(ref @ seed_boards[n] @ board_from_mrcal) for n in captures])
     seen.sort(key=lambda o: (frame_of[o[1].name], o[0]))  # mrcal wants the observations ordered by frame
     observations = np.zeros((len(seen), h * w, 3))
     observations[..., 2] = -1.0  # not detected: mrcal skips weights < 0
@@ -158,9 +149,9 @@ def _solve_seeded(views: dict[str, list[View]], board: BoardSpec, lensmodel: str
     for ci, cam in enumerate(seed):
         fx, fy, cx, cy, *dist = out["intrinsics"][ci]
         rt = out["extrinsics_rt_fromref"][ci - 1] if ci else np.zeros(6)
-        R_ref = cv2.Rodrigues(rt[:3])[0]
+        T = pose_from_rt(rt[:3], rt[3:]) @ ref  # back into the seed's world frame
         cameras.append(Camera(cam.id, cam.width, cam.height, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
-                              np.array(dist), R_ref @ ref.R, R_ref @ ref.t + rt[3:]))  # back into the seed's world frame
+                              np.array(dist), T[:3, :3], T[:3, 3]))
     inliers = out["weights"] > 0
     worst = float(np.linalg.norm(out["residuals"], axis=-1)[inliers].max())
     log = (f"mrcal.optimize ({lensmodel}, seeded from OpenCV): {len(seen)} board observations of {len(captures)} "

@@ -20,19 +20,8 @@ from scipy.sparse import csr_matrix
 from pipeline.errors import UserError
 
 from .boards import BoardSpec
-from .camera import Camera
+from .camera import Camera, pose_from_rt, rt_from_pose
 from .intrinsics import IntrinsicResult
-
-
-def _T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))[0]
-    T[:3, 3] = np.asarray(tvec, float).ravel()
-    return T
-
-
-def _rt(T: np.ndarray) -> np.ndarray:
-    return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])
 
 
 def spanning_tree(cameras: list[str], shared: dict[tuple[str, str], int]) -> list[tuple[str, str]]:
@@ -102,7 +91,7 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     """results: per camera; observations: (camera, capture) -> (corner ids, pixels). With refine_intrinsics,
     fx, fy, cx, cy and the distortion coefficients indexed by `free_dist` (default: all) are refined too."""
     names = list(results)
-    poses = {c: {v: _T(r, t) for v, r, t in zip(res.views, res.rvecs, res.tvecs)} for c, res in results.items()}
+    poses = {c: {v: pose_from_rt(r, t) for v, r, t in zip(res.views, res.rvecs, res.tvecs)} for c, res in results.items()}
     shared = {(a, b): len(set(poses[a]) & set(poses[b])) for i, a in enumerate(names) for b in names[i + 1:]}
     tree = spanning_tree(names, shared)
     cam_world = {names[0]: np.eye(4)}  # world-to-camera
@@ -110,9 +99,9 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
         common = sorted(set(poses[parent]) & set(poses[child]))
         # T_child = T_board->child @ inv(T_board->parent) @ T_parent; averaged over the shared captures
         estimates = [poses[child][v] @ np.linalg.inv(poses[parent][v]) @ cam_world[parent] for v in common]
-        rvecs = np.array([_rt(E)[:3] for E in estimates])
+        rvecs = np.array([rt_from_pose(E)[:3] for E in estimates])
         tvecs = np.array([E[:3, 3] for E in estimates])
-        cam_world[child] = _T(np.median(rvecs, 0), np.median(tvecs, 0))
+        cam_world[child] = pose_from_rt(np.median(rvecs, 0), np.median(tvecs, 0))
     captures = sorted({v for c, v in observations if c in poses and v in poses[c]})  # board poses with corners
     board_world = {}
     for v in captures:
@@ -127,8 +116,8 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     free = list(range(len(cams[names[0]].dist))) if free_dist is None else list(free_dist)
     n_intr = 4 + len(free) if refine_intrinsics else 0
     n_ext, n_bp = 6 * (n_cam - 1), 6 * n_board
-    x0 = np.concatenate([np.concatenate([_rt(cam_world[c]) for c in names[1:]]) if n_cam > 1 else np.zeros(0),
-                         np.concatenate([_rt(board_world[v]) for v in captures])])
+    x0 = np.concatenate([np.concatenate([rt_from_pose(cam_world[c]) for c in names[1:]]) if n_cam > 1 else np.zeros(0),
+                         np.concatenate([rt_from_pose(board_world[v]) for v in captures])])
     if refine_intrinsics:
         x0 = np.concatenate([x0, np.concatenate([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist[free]]
                                                  for c in cams.values()])])
@@ -202,11 +191,11 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
         k += len(ids)
     for i, c in enumerate(names):
         K, dist = intrinsics_of(i, intr)
-        T = _T(ext[i, :3], ext[i, 3:])
+        T = pose_from_rt(ext[i, :3], ext[i, 3:])
         mine = [residuals[key] for key in residuals if key[0] == c]
         rms = float(np.sqrt((np.concatenate(mine) ** 2).sum(1).mean())) if mine else None
         out_cams.append(Camera(c, cams[c].width, cams[c].height, K, np.asarray(dist), T[:3, :3], T[:3, 3], rms_px=rms))
-    boards = {v: _T(bp[j, :3], bp[j, 3:]) for v, j in board_index.items()}
+    boards = {v: pose_from_rt(bp[j, :3], bp[j, 3:]) for v, j in board_index.items()}
     return RigResult(out_cams, boards, residuals, points, float(np.sqrt((r**2).sum(1).mean())), tree)
 
 
