@@ -1,6 +1,6 @@
 """A synthetic preset's rig and its board captures alone, rendered and detected without the performance:
-what the calibrate bench and the ground-truth test calibrate (the demo's 1,440 board images take about a
-minute, its performance six)."""
+what the calibrate bench and the ground-truth test calibrate (the demo's 2,400 board images take about a
+minute; its performance six)."""
 
 from __future__ import annotations
 
