@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import importlib
 import importlib.machinery
 import importlib.util
 import re
@@ -15,6 +16,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .checks import CheckSpec
+from .imports import find_module
 from .yamlfile import YamlDocument, load_yaml, validation_error
 
 STAGE_NAME = re.compile(r"^[a-z][a-z0-9_]*$")
@@ -51,16 +53,19 @@ class StageSpec(BaseModel):
     params: dict[str, Any] = {}
     fan_out: FanOut | None = None
     checks: list[CheckSpec] = []
+    params_model: str | None = Field(
+        default=None, description="'module:Class', a pydantic model of the params: types, choices, defaults")
     version: str | None = None
-    code: list[str] = Field(default=[], description="further modules whose source enters the code digest")
+    code: list[str] = Field(default=[], description="modules that imports cannot show (a script run in a subprocess): "
+                                                    "they and what they import enter the code digest too")
     select: dict[str, list[str]] = Field(
         default={}, description="input -> globs: the stage reads only these files of that input, and only they enter its key")
 
-    @field_validator("run")
+    @field_validator("run", "params_model")
     @classmethod
-    def _ref(cls, value: str) -> str:
-        if not FUNCTION_REF.match(value):
-            raise ValueError(f"run {value!r} must be 'package.module:function'")
+    def _ref(cls, value: str | None) -> str | None:
+        if value is not None and not FUNCTION_REF.match(value):
+            raise ValueError(f"{value!r} must be 'package.module:name'")
         return value
 
     @field_validator("sources", mode="before")
@@ -84,6 +89,8 @@ class DagFile(BaseModel):
 class Stage:
     name: str
     spec: StageSpec
+    code_roots: tuple[Path, ...] = ()  # where the stage's project modules are looked up (pipeline.imports)
+    params_model: type[BaseModel] | None = None
 
     @property
     def module(self) -> str:
@@ -107,6 +114,7 @@ class Dag:
     file: DagFile
     stages: dict[str, Stage]
     order: list[str]
+    doc: YamlDocument | None = None  # where each value stands, for errors about params found later
 
     @property
     def root(self) -> Path:
@@ -145,16 +153,25 @@ def ensure_pythonpath(paths: list[str]) -> None:
             sys.path.insert(0, p)
 
 
-def module_files(module: str) -> list[Path]:
-    """The source files of a module: the file itself, or every file of a package (its data files too)."""
-    spec = importlib.util.find_spec(module)
-    if spec is None or spec.origin is None:
-        raise ModuleNotFoundError(module)
-    origin = Path(spec.origin)
+def module_root(module: str) -> Path | None:
+    """The folder holding a module's top-level package, found without importing anything."""
+    spec = _find_spec(module.split(".")[0])
+    if spec is None:
+        return None
     if spec.submodule_search_locations:
-        return sorted(p for p in origin.parent.rglob("*")
-                      if p.is_file() and "__pycache__" not in p.parts and p.suffix not in (".pyc", ".pyo"))
-    return [origin]
+        return Path(list(spec.submodule_search_locations)[0]).parent
+    return Path(spec.origin).parent if spec.origin else None
+
+
+def _load_params_model(doc: YamlDocument, loc: tuple, ref: str) -> type[BaseModel]:
+    module, name = ref.split(":")
+    try:
+        model = getattr(importlib.import_module(module), name, None)
+    except ImportError as exc:
+        raise doc.error(loc, f"params_model {ref!r}: cannot import {module!r}: {exc}") from None
+    if not (isinstance(model, type) and issubclass(model, BaseModel)):
+        raise doc.error(loc, f"params_model {ref!r} is not a pydantic model")
+    return model
 
 
 def _top_level_functions(path: Path) -> set[str]:
@@ -208,6 +225,27 @@ def _find_cycle(stages: dict[str, Stage], left: list[str]) -> list[str]:
         path.append(nxt)
 
 
+def resolve_params(stage: Stage, values: dict[str, Any], docs: list[tuple[YamlDocument, tuple, set[str]]]) -> dict[str, Any]:
+    """Validate params against the stage's model; the full params (defaults filled in) as JSON values.
+
+    docs: (document, location of the stage's params in it, the names it gives), the dataset spec first;
+    an unknown name or a bad value is a SpecError at the line of the document that gave it (the first
+    document where the value is no one's, e.g. a missing required param).
+    """
+    assert stage.params_model is not None
+    fields = stage.params_model.model_fields
+    try:
+        return stage.params_model.model_validate(values).model_dump(mode="json")
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        loc = tuple(err["loc"])
+        doc, base, _ = next((d for d in docs if loc and loc[0] in d[2]), docs[0])
+        where = ".".join(str(p) for p in loc)
+        name = f"param {stage.name}.{where}" if where else f"params of {stage.name}"
+        hint = f" (params: {', '.join(fields)})" if err["type"] == "extra_forbidden" else ""
+        raise doc.error(base + loc, f"{name}: {err['msg']}{hint}") from None
+
+
 def load_dag(path: Path) -> Dag:
     """Parse and validate dag.yaml; every problem is a SpecError naming the line."""
     path = path.resolve()
@@ -236,16 +274,25 @@ def load_dag(path: Path) -> Dag:
             for inp in stage.over:
                 if inp not in stage.spec.inputs:
                     raise doc.error(loc + ("fan_out", "over"), f"stage {name!r}: fan_out.over names {inp!r}, which is not an input")
-    dag = Dag(path=path, file=dag_file, stages=stages, order=[])
+    dag = Dag(path=path, file=dag_file, stages=stages, order=[], doc=doc)
     ensure_pythonpath(dag.pythonpath)
+    roots = [Path(p) for p in dag.pythonpath] + [dag.root]
     for name, stage in stages.items():
         loc = ("stages", name)
         _check_function(doc, loc + ("run",), stage.module, stage.function)
         if stage.spec.fan_out is not None:
             _check_function(doc, loc + ("fan_out",), stage.module, stage.spec.fan_out.items)
             _check_function(doc, loc + ("fan_out",), stage.module, stage.spec.fan_out.chunk)
+        own = [r for r in (module_root(m) for m in (stage.module, *stage.spec.code)) if r is not None]
+        stage.code_roots = tuple(dict.fromkeys(roots + own))
         for i, extra in enumerate(stage.spec.code):
-            if _find_spec(extra) is None:
+            if find_module(extra, stage.code_roots) is None:
                 raise doc.error(loc + ("code", i), f"stage {name!r}: code module {extra!r} not found")
+        if stage.spec.params_model is not None:
+            stage.params_model = _load_params_model(doc, loc + ("params_model",), stage.spec.params_model)
+            fields = stage.params_model.model_fields
+            for key in stage.spec.params:
+                if key not in fields:
+                    raise doc.error(loc + ("params", key), f"stage {name!r} has no param {key!r} (params: {', '.join(fields)})")
     dag.order = _topological_order(doc, stages)
     return dag

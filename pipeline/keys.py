@@ -2,33 +2,35 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from . import __version__
-from .dag import Stage, module_files
+from .dag import Stage
 from .hashing import digest_parts, file_sha256, key_of
+from .imports import import_closure, package_data_files
+
+
+ENGINE_PACKAGES = ("pipeline",)  # versioned by pipeline.__version__, not by its files' digests
 
 
 def code_version(stage: Stage) -> str:
-    """Digest of the stage's own source files, its `code:` modules, the pipeline version and `version:`.
+    """Digest of every project module the stage and its params model import, directly or not
+    (import_closure), its `code:` modules, the data files of the packages among them, the pipeline
+    version and `version:`.
 
-    Files are named relative to their module's folder, so moving the checkout keeps the digest.
+    Files are named relative to their root, so moving the checkout keeps the digest.
     """
     parts = [f"pipeline={__version__}", f"version={stage.spec.version or ''}"]
-    for module in [stage.module, *stage.spec.code]:
-        files = module_files(module)
-        base = files[0].parent if len(files) == 1 else _common_parent(files)
-        for path in files:
-            parts.append(f"{module}:{path.relative_to(base).as_posix()}={file_sha256(path)}")
+    modules = [stage.module, *stage.spec.code]
+    if stage.spec.params_model:
+        modules.append(stage.spec.params_model.split(":")[0])
+    closure = import_closure(modules, stage.code_roots, exclude=ENGINE_PACKAGES)
+    for source in sorted(closure.values(), key=lambda s: s.name):
+        files = [source.path] if source.path is not None else []
+        if source.folder is not None:
+            files += package_data_files(source.folder)
+        parts += [f"{path.relative_to(source.root).as_posix()}={file_sha256(path)}" for path in files]
     return digest_parts(parts)[:20]
-
-
-def _common_parent(files: Sequence[Path]) -> Path:
-    base = files[0].parent
-    while not all(base in f.parents for f in files):
-        base = base.parent
-    return base
 
 
 def stage_key(stage: Stage, code: str, params: Mapping[str, Any], input_digests: Mapping[str, str],

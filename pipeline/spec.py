@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .dag import Dag, load_dag
+from .dag import Dag, Stage, load_dag, resolve_params
 from .yamlfile import YamlDocument, load_yaml, validation_error
 
 DEFAULT_DAG = Path(__file__).resolve().parent.parent / "dag.yaml"
@@ -51,10 +51,15 @@ def _type_ok(default: Any, value: Any) -> bool:
 
 def _resolve_params(doc: YamlDocument, spec: DatasetSpec, dag: Dag) -> dict[str, dict[str, Any]]:
     params = {name: dict(stage.spec.params) for name, stage in dag.stages.items()}
-    for stage_name, overrides in spec.params.items():
+    for stage_name in spec.params:
         if stage_name not in dag.stages:
             raise doc.error(("params", stage_name), f"params for unknown stage {stage_name!r} (stages: {', '.join(dag.stages)})")
-        declared = dag.stages[stage_name].spec.params
+    for stage_name, stage in dag.stages.items():
+        overrides = spec.params.get(stage_name) or {}
+        if stage.params_model is not None:
+            params[stage_name] = _typed_params(doc, dag, stage, overrides)
+            continue
+        declared = stage.spec.params
         for key, value in overrides.items():
             loc = ("params", stage_name, key)
             if key not in declared:
@@ -63,6 +68,19 @@ def _resolve_params(doc: YamlDocument, spec: DatasetSpec, dag: Dag) -> dict[str,
                 raise doc.error(loc, f"param {stage_name}.{key} must be {type(declared[key]).__name__}, got {type(value).__name__} {value!r}")
             params[stage_name][key] = float(value) if isinstance(declared[key], float) else value
     return params
+
+
+def _typed_params(doc: YamlDocument, dag: Dag, stage: Stage, overrides: dict[str, Any]) -> dict[str, Any]:
+    """dag.yaml's params with the dataset's overrides, through the stage's model; an error names the
+    line of the value that fails, in the dataset spec or in dag.yaml."""
+    fields = stage.params_model.model_fields if stage.params_model else {}
+    for key in overrides:
+        if key not in fields:
+            raise doc.error(("params", stage.name, key), f"stage {stage.name!r} has no param {key!r} (params: {', '.join(fields)})")
+    docs = [(doc, ("params", stage.name), set(overrides))]
+    if dag.doc is not None:
+        docs.append((dag.doc, ("stages", stage.name, "params"), set(stage.spec.params)))
+    return resolve_params(stage, {**stage.spec.params, **overrides}, docs)
 
 
 def load_dataset(path: Path) -> Dataset:
