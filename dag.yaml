@@ -1,6 +1,7 @@
 # The stage graph. Each stage: `run` (module:function), inputs, sources (dataset files whose content
-# enters the key), params (defaults; a dataset spec may override them), checks (QA thresholds), and
-# `code` (shared modules whose source also enters the stage's code digest).
+# enters the key), `params_model` (a pydantic model: each param's type, choices and default; a dataset
+# spec overrides them and is checked against it when loaded), checks (QA thresholds), and `code` (only
+# for what imports cannot show: the code digest already follows every project module the stage imports).
 sources:
   label_table: datasets/visemes.yaml
 benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench]
@@ -15,12 +16,7 @@ stages:
       recording: {include: [session.yaml, "calib/**", "takes/**", "ground_truth/**"], optional: true}
       label_table: {include: ["**"]}
       actor_rig: {include: ["**"], optional: true}  # a supplied rig the synthetic studio renders
-    params:
-      mode: synthetic
-      seed: 0
-      decode_workers: 2
-      synthetic: {}
-    code: [stages.labels, stages.annotation_files, stages.ground_truth, calibration.boards, calibration.camera]
+    params_model: stages.capture.params:CaptureParams
     checks:
       - {check: "cameras >= 2", severity: error}
       - {check: "frames > 0", severity: error}
@@ -35,16 +31,7 @@ stages:
       capture: ["rig/**"]
     sources:
       rig: {include: ["**"], optional: true}
-    params:
-      components: 15
-      rig_neutral: neutral.obj
-      rig_targets: targets/*.obj
-      rig_exclude: []
-      rig_landmarks: []
-      rig_scale: 1.0
-      roi: []
-      reduce_faces: 0
-    code: [stages.capture.rig]
+    params_model: stages.facemodel.params:FacemodelParams
     checks:
       - {check: "explained_variance >= 0.9", severity: warn}
       - {check: "components >= 15", severity: error}
@@ -59,13 +46,7 @@ stages:
     sources:
       recording: {include: ["annotations/**"], optional: true}
       label_table: {include: ["**"]}
-    params:
-      viseme_tier: phonemes
-      expression_tier: expressions
-      word_tier: words
-      alphabet: disc
-      prefer: [eaf, textgrid, csv, tsv, txt]
-    code: [stages.annotation_files, stages.labels]
+    params_model: stages.annotations.params:AnnotationsParams
     checks:
       - {check: "sequences > 0", severity: error}
   calibrate:
@@ -77,15 +58,8 @@ stages:
     inputs: [capture]
     select:
       capture: [session.json, "calib/**", "ground_truth/cameras.json", "ground_truth/board_poses.json"]
-    params:
-      backend: opencv
-      coefficients: 8
-      outlier_sigma: 4.0
-      refine_intrinsics: true
-      min_views: 4
-      compare_mrcal: true
-      cross_validate: true
-    code: [calibration]
+    params_model: stages.calibrate.params:CalibrateParams
+    code: [calibration.mrcal_solve]  # run as a script by the system interpreter (python3-mrcal), never imported
     checks:
       - {check: "rms_px < 0.5", severity: error}
       - {check: "focal_err_pct < 0.2", severity: warn, optional: true}

@@ -35,18 +35,19 @@ def run(ctx: StageContext) -> None:
     from stages.labels import load_label_table
 
     from .importer import TierSettings, build_sequences, check_file, diff_sequences, sequence_json
+    from .params import AnnotationsParams
     from .report import write_report
 
-    p = ctx.params
+    p = AnnotationsParams.model_validate(ctx.params)
     table = load_label_table(ctx.sources["label_table"].path("visemes.yaml"))
     session = json.loads(ctx.inputs["capture"].file("session.json").read_text())
     fps, takes = float(session["fps"]), session["takes"]
-    settings = TierSettings(p["viseme_tier"], p["expression_tier"], p["word_tier"], p["alphabet"])
+    settings = TierSettings(p.viseme_tier, p.expression_tier, p.word_tier, p.alphabet)
     files = _annotation_files(ctx)
     unknown = sorted(set(files) - set(takes))
     if unknown:
         raise UserError(f"{files[unknown[0]][0]}: no take {unknown[0]!r} in this recording (takes: {', '.join(takes)})")
-    rank = {ext.lower(): i for i, ext in enumerate(p["prefer"])}
+    rank = {ext.lower(): i for i, ext in enumerate(p.prefer)}
     out: dict[str, dict] = {}
     problems = []
     for take, frames in takes.items():

@@ -15,8 +15,6 @@ import shutil
 import time
 from pathlib import Path
 
-from pydantic import ValidationError
-
 from pipeline.context import StageContext
 from pipeline.errors import UserError
 
@@ -24,25 +22,23 @@ from pipeline.errors import UserError
 def run(ctx: StageContext) -> None:
     from stages.labels import load_label_table
 
+    from .params import CaptureParams
     from .recording import ingest, validate_recording
     from .report import write_report
 
-    mode = ctx.params["mode"]
+    p = CaptureParams.model_validate(ctx.params)
     started = time.perf_counter()
-    if mode == "synthetic":
-        from .synthetic import SyntheticSpec, render_recording
+    if p.mode == "synthetic":
+        from .synthetic import render_recording
 
-        try:
-            spec = SyntheticSpec.model_validate(ctx.params["synthetic"])
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            raise UserError(f"capture param synthetic.{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+        spec = p.synthetic
+        assert spec is not None  # CaptureParams requires the recipe in synthetic mode
         table = load_label_table(ctx.sources["label_table"].path("visemes.yaml"))
         root = ctx.out_dir / "recording"
         ctx.log.info("rendering the synthetic studio into %s", root)
         progress = ctx.progress.start(1, "render")
         rig_source = ctx.sources.get("actor_rig")
-        summary = render_recording(spec, table, root, ctx.params["seed"],
+        summary = render_recording(spec, table, root, p.seed,
                                    lambda what, done, total: _update(progress, done, total),
                                    rig_folder=rig_source.root if rig_source is not None else None)
         render_seconds = time.perf_counter() - started
@@ -50,7 +46,7 @@ def run(ctx: StageContext) -> None:
         for sub in ("rig", "annotations", "ground_truth"):
             if (root / sub).is_dir():
                 shutil.copytree(root / sub, ctx.out_dir / sub)
-    elif mode == "recording":
+    else:
         source = ctx.sources["recording"]
         if source.root is None:
             raise UserError("capture: mode is 'recording' but the dataset gives no `recording` source folder")
@@ -58,13 +54,11 @@ def run(ctx: StageContext) -> None:
         summary = None
         if (root / "ground_truth").is_dir():
             shutil.copytree(root / "ground_truth", ctx.out_dir / "ground_truth")
-    else:
-        raise UserError(f"capture: mode must be 'synthetic' or 'recording', not {mode!r}")
     recording = validate_recording(root)
     jobs = sum(len(t.videos) for t in recording.takes)
     progress = ctx.progress.start(jobs, "decode")
     t0 = time.perf_counter()
-    session = ingest(recording, ctx.out_dir, workers=ctx.params["decode_workers"], progress=progress.advance)
+    session = ingest(recording, ctx.out_dir, workers=p.decode_workers, progress=progress.advance)
     decode_seconds = time.perf_counter() - t0
     frames = sum(session["takes"].values())
     ctx.metrics.update({"cameras": len(session["cameras"]), "takes": len(session["takes"]), "frames": frames,
