@@ -8,21 +8,13 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import psutil
 from rich.console import Console
 
-Result = dict[str, Any]
-BENCHMARKS: dict[str, Callable[[], list[Result]]] = {}
-
-
-def benchmark(name: str) -> Callable[[Callable[[], list[Result]]], Callable[[], list[Result]]]:
-    """Register a benchmark; it returns results {name, value, unit[, target, details]}."""
-    def register(fn: Callable[[], list[Result]]) -> Callable[[], list[Result]]:
-        BENCHMARKS[name] = fn
-        return fn
-    return register
+from . import engine_bench  # noqa: F401  (importing it registers the engine's own benchmarks)
+from .benchmarks import BENCHMARKS, Result
 
 
 def machine() -> dict[str, Any]:
@@ -36,10 +28,10 @@ def machine() -> dict[str, Any]:
 
 
 def _load_modules(dag_path: Path | None) -> None:
+    """Import the modules dag.yaml's `benchmarks:` names, which register their benchmarks."""
     from .dag import load_dag
     from .spec import DEFAULT_DAG
 
-    importlib.import_module("pipeline.engine_bench")
     path = dag_path or DEFAULT_DAG
     if path.exists():
         for module in load_dag(path).file.benchmarks:

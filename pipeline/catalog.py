@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .states import PRODUCED, RunState, RunStatus
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
     id INTEGER PRIMARY KEY AUTOINCREMENT, dataset TEXT, dataset_path TEXT, command TEXT,
@@ -76,13 +78,13 @@ class Catalog:
     def begin_run(self, dataset: str, dataset_path: str, command: str) -> int:
         cur = self.db.execute(
             "INSERT INTO runs (dataset, dataset_path, command, host, started, status) VALUES (?,?,?,?,?,?)",
-            (dataset, dataset_path, command, socket.gethostname(), time.time(), "running"))
+            (dataset, dataset_path, command, socket.gethostname(), time.time(), RunStatus.RUNNING))
         return int(cur.lastrowid)
 
-    def end_run(self, run_id: int, status: str) -> None:
+    def end_run(self, run_id: int, status: RunStatus) -> None:
         self.db.execute("UPDATE runs SET finished=?, status=? WHERE id=?", (time.time(), status, run_id))
 
-    def record_stage(self, run_id: int, stage: str, key: str | None, state: str, seconds: float,
+    def record_stage(self, run_id: int, stage: str, key: str | None, state: RunState, seconds: float,
                      message: str = "", chunks_computed: int = 0, chunks_reused: int = 0) -> None:
         self.db.execute("INSERT OR REPLACE INTO run_stages VALUES (?,?,?,?,?,?,?,?)",
                         (run_id, stage, key, state, seconds, message, chunks_computed, chunks_reused))
@@ -132,11 +134,12 @@ class Catalog:
             "SELECT * FROM run_stages WHERE stage=? AND key=? ORDER BY run_id DESC LIMIT 1", (stage, key)).fetchone()
 
     def previous_key(self, stage: str, dataset: str, not_key: str) -> str | None:
-        """The key this stage had in the latest run of the dataset where it had another key."""
+        """The key this stage had in the latest run of the dataset where it had another key and an artifact."""
+        produced = tuple(PRODUCED)
         row = self.db.execute(
             "SELECT rs.key FROM run_stages rs JOIN runs r ON r.id = rs.run_id WHERE rs.stage=? AND r.dataset=? "
-            "AND rs.key IS NOT NULL AND rs.key != ? AND rs.state IN ('ran', 'cached', 'check_failed') "
-            "ORDER BY rs.run_id DESC LIMIT 1", (stage, dataset, not_key)).fetchone()
+            f"AND rs.key IS NOT NULL AND rs.key != ? AND rs.state IN ({','.join('?' * len(produced))}) "
+            "ORDER BY rs.run_id DESC LIMIT 1", (stage, dataset, not_key, *produced)).fetchone()
         return row["key"] if row else None
 
     def check_results(self, run_id: int, stage: str) -> list[dict[str, Any]]:

@@ -14,12 +14,14 @@ from rich.console import Console
 from rich.table import Table
 
 from .errors import UserError
+from .states import DONE, RunState
 
 console = Console(stderr=True, highlight=False, soft_wrap=True)
 out = Console(highlight=False, soft_wrap=True)
 
-STATE_STYLE = {"cached": "green", "ran": "cyan", "stale": "yellow", "missing": "dim", "failed": "red bold",
-               "check_failed": "red", "blocked": "magenta", "awaiting_approval": "yellow"}
+STATE_STYLE = {RunState.CACHED: "green", RunState.RAN: "cyan", RunState.STALE: "yellow", RunState.MISSING: "dim",
+               RunState.FAILED: "red bold", RunState.CHECK_FAILED: "red", RunState.BLOCKED: "magenta",
+               RunState.AWAITING_APPROVAL: "yellow"}
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
 
 
@@ -71,8 +73,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         _print_json(summary)
     else:
         for s in states:
-            if s.state not in ("cached", "ran"):
-                console.print(f"[{STATE_STYLE.get(s.state, '')}]{s.stage}: {s.state}[/] {s.message}")
+            if s.state not in DONE:
+                console.print(f"[{STATE_STYLE[s.state]}]{s.stage}: {s.state}[/] {s.message}")
         console.print(f"run {run_id}: " + ("[green]ok[/]" if summary["ok"] else "[red]not complete[/]"))
     return 0 if summary["ok"] else 1
 
@@ -88,8 +90,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     for col in ("stage", "state", "key", "seconds", "note"):
         table.add_column(col)
     for s in plan:
-        table.add_row(s.stage, f"[{STATE_STYLE.get(s.state, '')}]{s.state}[/]", s.key or "-",
-                      f"{s.seconds:.2f}" if s.state == "cached" else "", s.message)
+        table.add_row(s.stage, f"[{STATE_STYLE[s.state]}]{s.state}[/]", s.key or "-",
+                      f"{s.seconds:.2f}" if s.state == RunState.CACHED else "", s.message)
     out.print(table)
     return 0
 

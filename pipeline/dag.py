@@ -13,7 +13,7 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator
 
 from .checks import CheckSpec
 from .imports import find_module
@@ -63,9 +63,10 @@ class StageSpec(BaseModel):
 
     @field_validator("run", "params_model")
     @classmethod
-    def _ref(cls, value: str | None) -> str | None:
+    def _ref(cls, value: str | None, info: ValidationInfo) -> str | None:
         if value is not None and not FUNCTION_REF.match(value):
-            raise ValueError(f"{value!r} must be 'package.module:name'")
+            what = "function" if info.field_name == "run" else "Class"
+            raise ValueError(f"{info.field_name} {value!r} must be 'package.module:{what}'")
         return value
 
     @field_validator("sources", mode="before")

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import yaml
 
-from .bench import Result, benchmark
+from .benchmarks import Result, benchmark
 from .executors import make_executor
 from .runner import Engine
 from .spec import load_dataset
+from .states import RunState
 from .store import ArtifactStore
 
 CHUNKS = 1000
@@ -90,7 +91,8 @@ def engine_benchmarks() -> list[Result]:
         (root / "project" / "numbers" / "00007.txt").write_text("7000\n")
         touched = _run(spec, store, 2)
         fan = touched["states"]["fan"]
+        reran = sorted(s for s, st in touched["states"].items() if st.state == RunState.RAN)
         results.append({"name": "engine.touch_one_source_rerun_s", "value": touched["wall"], "unit": "s",
                         "details": {"chunks_computed": fan.chunks_computed, "chunks_reused": fan.chunks_reused,
-                                    "reran": sorted(s for s, st in touched["states"].items() if st.state == "ran")}})
+                                    "reran": reran}})
     return results

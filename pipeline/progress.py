@@ -8,10 +8,12 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from .runner import Observer, StageState
+from .states import RunState
 
-MARK = {"cached": "[green]cached[/]", "ran": "[cyan]ran[/]", "failed": "[red bold]FAILED[/]",
-        "check_failed": "[red]check failed[/]", "blocked": "[magenta]blocked[/]",
-        "awaiting_approval": "[yellow]awaiting approval[/]"}
+# What a run can make of a stage; `stale` and `missing` are plan states only.
+MARK = {RunState.CACHED: "[green]cached[/]", RunState.RAN: "[cyan]ran[/]", RunState.FAILED: "[red bold]FAILED[/]",
+        RunState.CHECK_FAILED: "[red]check failed[/]", RunState.BLOCKED: "[magenta]blocked[/]",
+        RunState.AWAITING_APPROVAL: "[yellow]awaiting approval[/]"}
 
 
 class RichObserver(Observer):
@@ -67,5 +69,5 @@ class RichObserver(Observer):
             extra = f", chunks {state.chunks_computed} computed / {state.chunks_reused} reused"
         warn = [c for c in state.checks if not c["passed"] and c["severity"] == "warn"]
         self.console.print(f"{state.stage:<14} {MARK.get(state.state, state.state)} {state.key or ''}"
-                           + (f" {state.seconds:.2f} s" if state.state == "ran" else "") + extra
+                           + (f" {state.seconds:.2f} s" if state.state == RunState.RAN else "") + extra
                            + "".join(f"\n  [yellow]warn[/] {c['message']}" for c in warn))

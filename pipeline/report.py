@@ -15,12 +15,14 @@ from typing import Any
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 
 from .runner import Engine, StageState
+from .states import PRODUCED, RunState
 from .store import LOG, REPORT_DIR
 
 TEMPLATES = Path(__file__).parent / "templates"
-STATE_COLOURS = {"cached": "#2e8540", "ran": "#1f6fb5", "failed": "#c62828", "check_failed": "#e65100",
-                 "blocked": "#7b1fa2", "stale": "#b58900", "missing": "#8a939c", "awaiting_approval": "#b58900"}
-LABELS = {"ran": "rerun", "check_failed": "check failed", "awaiting_approval": "awaiting approval"}
+STATE_COLOURS = {RunState.CACHED: "#2e8540", RunState.RAN: "#1f6fb5", RunState.FAILED: "#c62828",
+                 RunState.CHECK_FAILED: "#e65100", RunState.BLOCKED: "#7b1fa2", RunState.STALE: "#b58900",
+                 RunState.MISSING: "#8a939c", RunState.AWAITING_APPROVAL: "#b58900"}
+LABELS = {RunState.RAN: "rerun", RunState.CHECK_FAILED: "check failed", RunState.AWAITING_APPROVAL: "awaiting approval"}
 HISTORY_RUNS = 12
 
 
@@ -34,7 +36,7 @@ def _fmt(v: Any) -> str:
     return json.dumps(v) if not isinstance(v, str) else v
 
 
-def dag_svg(engine: Engine, states: dict[str, str]) -> str:
+def dag_svg(engine: Engine, states: dict[str, RunState]) -> str:
     """The stage graph in layers by depth, each box linking to its page and coloured by state."""
     dag = engine.dag
     depth: dict[str, int] = {}
@@ -57,10 +59,10 @@ def dag_svg(engine: Engine, states: dict[str, str]) -> str:
             parts.append(f'<line x1="{x1 + w}" y1="{y1 + h / 2}" x2="{x2}" y2="{y2 + h / 2}" stroke="#56606b" marker-end="url(#arrow)"/>')
     for name in dag.order:
         x, y = pos[name]
-        state = states.get(name, "missing")
+        state = states.get(name, RunState.MISSING)
         label = html.escape(LABELS.get(state, state))
         parts.append(f'<a href="stages/{name}.html"><g class="node s-{state}"><title>{html.escape(name)}: {label}</title>'
-                     f'<rect x="{x}" y="{y}" width="{w}" height="{h}" rx="6" fill="{STATE_COLOURS.get(state, "#8a939c")}"/>'
+                     f'<rect x="{x}" y="{y}" width="{w}" height="{h}" rx="6" fill="{STATE_COLOURS[state]}"/>'
                      f'<text x="{x + w / 2}" y="{y + 17}" text-anchor="middle" fill="#fff" font-weight="600">{html.escape(name)}</text>'
                      f'<text x="{x + w / 2}" y="{y + 32}" text-anchor="middle" fill="#fff" font-size="11">{label}</text></g></a>')
     parts.append("</svg>")
@@ -109,7 +111,7 @@ def build_site(engine: Engine, out: Path) -> Path:
     runs = engine.catalog.runs(limit=HISTORY_RUNS)
     last = runs[0] if runs else None
     last_states = {r["stage"]: r for r in engine.catalog.run_stages(last["id"])} if last else {}
-    common = {"dataset": engine.dataset.name}
+    common = {"dataset": engine.dataset.name, "state_colours": STATE_COLOURS}
 
     stages = []
     for name in engine.dag.order:
@@ -117,11 +119,11 @@ def build_site(engine: Engine, out: Path) -> Path:
         planned: StageState = plan[name]
         in_last = last_states.get(name)
         state = planned.state
-        if in_last is not None and planned.state == "cached" and in_last["key"] == planned.key:
-            state = in_last["state"]
-        elif in_last is not None and in_last["state"] in ("failed", "blocked", "awaiting_approval"):
-            state = in_last["state"]
-        key = planned.key if planned.state == "cached" else (in_last["key"] if in_last else planned.key)
+        if in_last is not None and planned.state == RunState.CACHED and in_last["key"] == planned.key:
+            state = RunState(in_last["state"])
+        elif in_last is not None and in_last["state"] not in PRODUCED:  # failed, blocked or awaiting approval
+            state = RunState(in_last["state"])
+        key = planned.key if planned.state == RunState.CACHED else (in_last["key"] if in_last else planned.key)
         manifest = engine.store.manifest(name, key) if key else None
         art_dir = engine.store.artifact_dir(name, key) if manifest else None
         checks = _checks(engine.catalog.check_results(last["id"], name)) if last else []

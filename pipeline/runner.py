@@ -27,6 +27,7 @@ from .keys import chunk_key, code_version, stage_key
 from .lock import StoreLock
 from .sources import SourceSet, glob_regex, select_sources
 from .spec import Dataset
+from .states import DONE, RunState, RunStatus
 from .store import CHUNK_META, LOG, ArtifactStore, content_digest, hash_tree, link_tree
 
 log = logging.getLogger("facestudio")
@@ -34,13 +35,10 @@ log = logging.getLogger("facestudio")
 
 @dataclass
 class StageState:
-    """One stage's standing in a plan or a run.
-
-    state: cached | ran | stale | missing | failed | check_failed | blocked | awaiting_approval
-    """
+    """One stage's standing in a plan or a run."""
 
     stage: str
-    state: str
+    state: RunState
     key: str | None = None
     digest: str | None = None
     seconds: float = 0.0
@@ -128,7 +126,7 @@ class Engine:
         for name in self.dag.order:
             stage = self.dag.stages[name]
             if not all(i in done for i in stage.spec.inputs):
-                out.append(StageState(name, "stale" if name in seen else "missing",
+                out.append(StageState(name, RunState.STALE if name in seen else RunState.MISSING,
                                       message="waits for " + ", ".join(i for i in stage.spec.inputs if i not in done)))
                 continue
             key = self.key_for(stage, self._input_digests(stage, done))
@@ -136,16 +134,16 @@ class Engine:
             if digest is not None:
                 done[name] = (key, digest)
                 row = self.catalog.artifact(name, key)
-                out.append(StageState(name, "cached", key, digest, seconds=row["seconds"] if row else 0.0))
+                out.append(StageState(name, RunState.CACHED, key, digest, seconds=row["seconds"] if row else 0.0))
                 continue
             last = self.catalog.last_state(name, key)
-            if last is not None and last["state"] == "failed":
-                out.append(StageState(name, "failed", key, message=last["message"]))
+            if last is not None and last["state"] == RunState.FAILED:
+                out.append(StageState(name, RunState.FAILED, key, message=last["message"]))
             elif name in seen:
                 current = {i: done[i][1] for i in stage.spec.inputs}
-                out.append(StageState(name, "stale", key, message=self._why_stale(stage, key, current)))
+                out.append(StageState(name, RunState.STALE, key, message=self._why_stale(stage, key, current)))
             else:
-                out.append(StageState(name, "missing", key))
+                out.append(StageState(name, RunState.MISSING, key))
         self.catalog.flush_stats()
         return out
 
@@ -176,7 +174,7 @@ class Engine:
             raise UserError(f"unknown stage {name!r} (stages: {', '.join(self.dag.order)})")
         for state in self.plan():
             if state.stage == name:
-                return state.key if state.state == "cached" else None
+                return state.key if state.state == RunState.CACHED else None
         return None
 
     def require_current_key(self, name: str) -> str:
@@ -202,7 +200,7 @@ class Engine:
         with StoreLock(self.store.root):
             run_id = self.catalog.begin_run(self.dataset.name, str(self.dataset.path), command)
             states: dict[str, StageState] = {}
-            status = "failed"
+            status = RunStatus.FAILED
             try:
                 for index, name in enumerate(wanted):
                     self.observer.stage_started(name, index, len(wanted))
@@ -211,10 +209,10 @@ class Engine:
                     self.catalog.record_stage(run_id, name, state.key, state.state, state.seconds, state.message,
                                               state.chunks_computed, state.chunks_reused)
                     self.observer.stage_finished(state)
-                ok = all(s.state in ("cached", "ran") for s in states.values())
-                status = "ok" if ok else "failed"
+                ok = all(s.state in DONE for s in states.values())
+                status = RunStatus.OK if ok else RunStatus.FAILED
             except UserError:
-                status = "error"
+                status = RunStatus.ERROR
                 raise
             finally:
                 self.catalog.flush_stats()
@@ -224,22 +222,22 @@ class Engine:
     def _run_stage(self, stage: Stage, states: dict[str, StageState], forced: bool,
                    executor: Executor, run_id: int) -> StageState:
         name = stage.name
-        blockers = [i for i in stage.spec.inputs if states[i].state not in ("cached", "ran")]
+        blockers = [i for i in stage.spec.inputs if states[i].state not in DONE]
         if blockers:
             why = "; ".join(f"{b} {states[b].state}" + (f" ({states[b].message})" if states[b].message else "")
                             for b in blockers)
-            return StageState(name, "blocked", message=f"not run: {why}")
+            return StageState(name, RunState.BLOCKED, message=f"not run: {why}")
         for inp in stage.spec.inputs:
             if inp in self.dataset.spec.require_approval:
                 decision = self.catalog.approval(inp, states[inp].key)
                 if decision is None or decision["decision"] != "approve":
-                    return StageState(name, "awaiting_approval",
+                    return StageState(name, RunState.AWAITING_APPROVAL,
                                       message=f"{inp} {states[inp].key} needs a QA approval: facestudio qa approve {inp}")
         input_digests = self._input_digests(stage, {i: (states[i].key, states[i].digest) for i in stage.spec.inputs})
         key = self.key_for(stage, input_digests)
         manifest = None if forced else self.store.manifest(name, key)
         if manifest is not None:
-            state = StageState(name, "cached", key, manifest["digest"], seconds=0.0)
+            state = StageState(name, RunState.CACHED, key, manifest["digest"], seconds=0.0)
         else:
             state, manifest = self._execute(stage, key, states, input_digests, forced, executor, run_id)
             if manifest is None:
@@ -249,7 +247,7 @@ class Engine:
         state.checks = results
         failed = [r for r in results if not r["passed"] and r["severity"] == "error"]
         if failed:
-            state.state = "check_failed"
+            state.state = RunState.CHECK_FAILED
             state.message = "; ".join(r["message"] for r in failed)
         return state
 
@@ -274,7 +272,7 @@ class Engine:
         earlier = self.store.manifest(name, previous) if previous else None
         if previous and earlier:
             ctx.previous = InputArtifact(name, previous, earlier["digest"], self.store.artifact_dir(name, previous), earlier)
-        state = StageState(name, "ran", key)
+        state = StageState(name, RunState.RAN, key)
         try:
             logger.info("stage %s key %s (code %s) on %s", name, key, self.code(stage), socket.gethostname())
             known: dict[str, str] = {}
@@ -314,7 +312,7 @@ class Engine:
             failed.mkdir(parents=True)
             shutil.copyfile(tmp / LOG, failed / LOG)
             shutil.rmtree(tmp, ignore_errors=True)
-            state.state, state.seconds = "failed", time.perf_counter() - started
+            state.state, state.seconds = RunState.FAILED, time.perf_counter() - started
             state.message = f"{type(exc).__name__}: {exc} (log: {failed / LOG})"
             return state, None
         finally:
@@ -374,4 +372,4 @@ def make_chunks(items: list[Item], chunk_size: int) -> list[list[Item]]:
 
 def run_summary(run_id: int, states: list[StageState]) -> dict[str, Any]:
     return {"run_id": run_id, "stages": {s.stage: s.to_json() for s in states},
-            "ok": all(s.state in ("cached", "ran") for s in states)}
+            "ok": all(s.state in DONE for s in states)}

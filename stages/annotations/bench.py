@@ -10,7 +10,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.bench import Result, benchmark
+from pipeline.benchmarks import Result, benchmark
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -6,18 +6,18 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-from pipeline.bench import Result, benchmark
+from pipeline.benchmarks import Result, benchmark
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 @benchmark("calibrate")
 def calibrate_benchmarks() -> list[Result]:
+    from calibration.errors import CalibrationError
     from calibration.exports import mrcal_lensmodel
     from calibration.mrcal_backend import calibrate_mrcal, seed_from
-    from calibration.pipeline import calibrate
     from calibration.rig import ground_truth_errors
-    from pipeline.errors import UserError
+    from calibration.solve import calibrate
 
     from .synthetic_rig import rig_captures
 
@@ -43,7 +43,7 @@ def calibrate_benchmarks() -> list[Result]:
                    "focal_err_pct": errors["focal_err_pct"]}
         if m.joint:
             details.update(errors)
-    except UserError as exc:
+    except CalibrationError as exc:
         details = {"failed": str(exc)}
     results.append({"name": "calibrate.mrcal_seconds.demo", "value": time.perf_counter() - t0, "unit": "s", "details": details})
     return results

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.bench import Result, benchmark
+from pipeline.benchmarks import Result, benchmark
 
 REPO = Path(__file__).resolve().parents[2]
 
