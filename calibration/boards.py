@@ -2,7 +2,8 @@
 
 SPEC strings: `chessboard:9x6[:25mm]` (inner corners x, y; square size) or
 `charuco:5x7:40mm:30mm:DICT_6X6_250[:legacy]` (squares x, squares y, square, marker, dictionary).
-Board coordinates: metres, origin at the board's top-left corner, x right, y down, z into the board.
+Board coordinates (docs/conventions.md): metres, origin at the board's top-left corner, x right, y down,
+z into the board.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.errors import UserError
+from .errors import CalibrationError
 
 _LENGTH = re.compile(r"^(\d+(?:\.\d+)?)(mm|cm|m)$")
 _SIZE = re.compile(r"^(\d+)x(\d+)$")
@@ -44,7 +45,7 @@ class BoardSpec:
         n = (self.cols + 1, self.rows + 1) if self.kind == "chessboard" else (self.cols, self.rows)
         return n[0] * self.square, n[1] * self.square
 
-    def charuco(self) -> "cv2.aruco.CharucoBoard":
+    def charuco(self) -> cv2.aruco.CharucoBoard:
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
         board = cv2.aruco.CharucoBoard((self.cols, self.rows), self.square, self.marker, dictionary)
         board.setLegacyPattern(self.legacy)
@@ -69,12 +70,13 @@ class BoardSpec:
         for r in range(self.rows + 1):
             for c in range(self.cols + 1):
                 if (r + c) % 2 == 0:
-                    img[int(round(m + r * sq)):int(round(m + (r + 1) * sq)), int(round(m + c * sq)):int(round(m + (c + 1) * sq))] = 0
+                    img[int(round(m + r * sq)):int(round(m + (r + 1) * sq)),
+                        int(round(m + c * sq)):int(round(m + (c + 1) * sq))] = 0
         return img
 
 
 def parse_board(spec: str) -> BoardSpec:
-    """Parse a board SPEC string; an unknown one is a UserError listing examples."""
+    """Parse a board SPEC string; an unknown one is a CalibrationError listing examples."""
     parts = spec.strip().split(":")
     try:
         kind = parts[0].lower()
@@ -95,7 +97,7 @@ def parse_board(spec: str) -> BoardSpec:
             return BoardSpec("charuco", cols, rows, square, marker, dictionary, legacy)
         raise ValueError("unknown board kind or wrong number of fields")
     except ValueError as exc:
-        raise UserError(f"board spec {spec!r}: {exc}; examples: {EXAMPLES}") from None
+        raise CalibrationError(f"board spec {spec!r}: {exc}; examples: {EXAMPLES}") from None
 
 
 def _size(text: str) -> tuple[int, int]:

@@ -1,8 +1,8 @@
-"""Camera models: pinhole + OpenCV distortion (5, 8, 12 or 14 coefficients). The one place where
+"""Camera models: pinhole + OpenCV distortion (4, 5, 8, 12 or 14 coefficients). The one place where
 projection, unprojection, undistortion and their Jacobians live.
 
-Conventions: OpenCV cameras (x right, y down, z forward), world-to-camera R, t, metres, pixel centres
-at integer coordinates.
+Conventions (docs/conventions.md): OpenCV cameras (x right, y down, z forward), world-to-camera R, t
+(`T_cam_world`), metres, pixel centres at integer coordinates.
 """
 
 from __future__ import annotations
@@ -12,20 +12,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-MODELS = {5: "opencv5", 8: "opencv8", 12: "opencv12", 14: "opencv14"}
+from .poses import T_from_R_t, axis_angle_from_R
 
-
-def pose_from_rt(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    """The 4x4 rigid transform of an axis-angle rotation and a translation (OpenCV's rvec, tvec)."""
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, float).reshape(3, 1))[0]
-    T[:3, 3] = np.asarray(tvec, float).ravel()
-    return T
-
-
-def rt_from_pose(T: np.ndarray) -> np.ndarray:
-    """(rvec, tvec) of a 4x4 rigid transform, as one 6-vector."""
-    return np.concatenate([cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]])
+# OpenCV's distortion vectors by length: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tau_x tau_y]]]]
+MODELS = {4: "opencv4", 5: "opencv5", 8: "opencv8", 12: "opencv12", 14: "opencv14"}
 
 
 @dataclass
@@ -50,12 +40,13 @@ class Camera:
 
     @property
     def rvec(self) -> np.ndarray:
-        return cv2.Rodrigues(self.R)[0].ravel()
+        """OpenCV's rvec of R (world to camera)."""
+        return axis_angle_from_R(self.R)
 
     @property
-    def pose(self) -> np.ndarray:
-        """World-to-camera as a 4x4 transform."""
-        return pose_from_rt(self.rvec, self.t)
+    def T_cam_world(self) -> np.ndarray:
+        """The 4x4 transform taking world points into this camera's frame."""
+        return T_from_R_t(self.R, self.t)
 
     def to_json(self) -> dict:
         out = {"id": self.id, "width": self.width, "height": self.height, "model": self.model,
@@ -66,7 +57,7 @@ class Camera:
         return out
 
     @classmethod
-    def from_json(cls, d: dict) -> "Camera":
+    def from_json(cls, d: dict) -> Camera:
         return cls(d["id"], int(d["width"]), int(d["height"]), np.array(d["K"], float), np.array(d["dist"], float),
                    np.array(d["R"], float), np.array(d["t"], float), np.array(d.get("gain", [1, 1, 1]), float),
                    d.get("rms_px"))

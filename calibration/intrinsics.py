@@ -8,14 +8,15 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from pipeline.errors import UserError
-
 from .boards import BoardSpec, Detection
 from .camera import Camera
+from .errors import CalibrationError
 
 # Coefficients of the OpenCV model: 3 = k1 p1 p2, 4 = k1 k2 p1 p2 (the rest fixed at 0, for narrow lenses
 # whose higher terms are not observable and only overfit), 5 = + k3, 8 = rational, 12 = + thin prism, 14 = + tilt.
-FLAGS = {3: cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3, 4: cv2.CALIB_FIX_K3, 5: 0, 8: cv2.CALIB_RATIONAL_MODEL, 12: cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL,
+# OpenCV has no 3-coefficient model: a solve of 3 is kept as the 4 (k1 0 p1 p2), which holds it exactly.
+FLAGS = {3: cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3, 4: cv2.CALIB_FIX_K3, 5: 0, 8: cv2.CALIB_RATIONAL_MODEL,
+         12: cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL,
          14: cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL}
 MIN_CORNERS = 6
 
@@ -32,7 +33,7 @@ class View:
 class IntrinsicResult:
     camera: Camera
     views: list[str]  # the views used, after outlier rejection
-    rvecs: list[np.ndarray]  # board-to-camera, per used view
+    rvecs: list[np.ndarray]  # OpenCV's board-to-camera (rvec, tvec), per used view
     tvecs: list[np.ndarray]
     residuals: dict[str, np.ndarray]  # view -> (N, 2) observed - projected, inliers only
     points: dict[str, np.ndarray]  # view -> (N, 2) the observed pixels those residuals belong to
@@ -67,17 +68,18 @@ def check_not_degenerate(camera_id: str, views: list[View], board: BoardSpec) ->
         H = H / H[2, 2]
         tilts.append(np.linalg.norm(H[2, :2]) * max(board.size))
     if tilts and max(tilts) < 0.02:
-        raise UserError(f"camera {camera_id}: every board view is fronto-parallel (largest perspective tilt {max(tilts):.3f}): "
-                        "the focal length cannot be recovered; record captures with the board tilted 30-45 degrees")
+        raise CalibrationError(f"camera {camera_id}: every board view is fronto-parallel "
+                               f"(largest perspective tilt {max(tilts):.3f}): "
+                               "the focal length cannot be recovered; record captures with the board tilted 30-45 degrees")
 
 
 def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View], board: BoardSpec,
                          coefficients: int = 8, min_views: int = 4, outlier_sigma: float = 4.0) -> IntrinsicResult:
     usable = [v for v in views if len(v.detection) >= MIN_CORNERS and spans_plane(board, v.detection.ids)]
     if len(usable) < min_views:
-        raise UserError(f"camera {camera_id}: only {len(usable)} usable board captures (need {min_views}, each with "
-                        f">= {MIN_CORNERS} corners, not all on one line); record more captures with the board filling "
-                        "different parts of the image")
+        raise CalibrationError(f"camera {camera_id}: only {len(usable)} usable board captures (need {min_views}, each with "
+                               f">= {MIN_CORNERS} corners, not all on one line); record more captures with the board filling "
+                               "different parts of the image")
     check_not_degenerate(camera_id, usable, board)
     obj_all = board.object_points().astype(np.float32)
     masks = {v.name: np.ones(len(v.detection), bool) for v in usable}
@@ -93,10 +95,11 @@ def calibrate_intrinsics(camera_id: str, size: tuple[int, int], views: list[View
         if board.kind == "charuco" or coefficients > 5:
             flags |= cv2.CALIB_USE_INTRINSIC_GUESS
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-        n_dist = max(coefficients, 5)
-        _, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, size, K0, np.zeros(n_dist), flags=flags,
-                                                       criteria=criteria)
-        dist = dist.ravel()[:n_dist]
+        # calibrateCamera solves at least 5 coefficients (k3 fixed at 0 for 3 and 4); the camera keeps the
+        # model that was solved, so that its exports name it (LENSMODEL_OPENCV4, not 5)
+        _, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, size, K0, np.zeros(max(coefficients, 5)),
+                                                       flags=flags, criteria=criteria)
+        dist = dist.ravel()[:max(coefficients, 4)]
         residuals, points = {}, {}
         for v, o, im, r, t in zip(active, objs, imgs, rvecs, tvecs):
             proj = cv2.projectPoints(o.astype(np.float64), r, t, K, dist)[0].reshape(-1, 2)

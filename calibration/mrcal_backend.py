@@ -22,13 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import UserError
-
 from .boards import BoardSpec
-from .camera import Camera, pose_from_rt, rt_from_pose
+from .camera import Camera
+from .errors import CalibrationError
 from .exports import read_cameramodel
 from .intrinsics import View
-from .pipeline import Calibration
+from .poses import T_from_rt6, T_from_rvec_tvec, rt6_from_T
+from .solve import Calibration
 
 TOOL = "mrcal-calibrate-cameras"
 SYSTEM_PYTHON = "/usr/bin/python3"
@@ -58,7 +58,7 @@ def write_corners(path: Path, views: dict[str, list[View]], board: BoardSpec) ->
     captures = sorted({v.name for vs in views.values() for v in vs})
     frame = {name: i for i, name in enumerate(captures)}
     lines, globs = ["# filename x y level"], []
-    for ci, (cam, vs) in enumerate(views.items()):
+    for ci, vs in enumerate(views.values()):
         globs.append(f"cam{ci:03d}-*.png")
         for v in vs:
             fname = f"cam{ci:03d}-{frame[v.name]:05d}.png"
@@ -83,18 +83,18 @@ def module_available() -> bool:
     return subprocess.run([SYSTEM_PYTHON, "-c", "import mrcal"], capture_output=True, check=False).returncode == 0
 
 
-Seed = tuple[list[Camera], dict[str, np.ndarray]]  # cameras in one world frame, capture -> board-to-world 4x4
+Seed = tuple[list[Camera], dict[str, np.ndarray]]  # cameras in one world frame, capture -> 4x4 T_world_board
 
 
 def seed_from(cal: Calibration) -> Seed:
     """OpenCV's solution as mrcal's seed: the joint rig's cameras and board poses, or for one camera its
     intrinsic solve's board poses, the camera at the world origin."""
     if cal.rig is not None:
-        return cal.rig.cameras, cal.rig.board_poses
+        return cal.rig.cameras, cal.rig.T_world_board
     (res,) = cal.intrinsics.values()
-    boards = {name: pose_from_rt(rvec, tvec) for name, rvec, tvec in zip(res.views, res.rvecs, res.tvecs)}
+    T_world_board = dict(zip(res.views, T_from_rvec_tvec(np.array(res.rvecs), np.array(res.tvecs))))
     c = res.camera
-    return [Camera(c.id, c.width, c.height, c.K, c.dist, np.eye(3), np.zeros(3))], boards
+    return [Camera(c.id, c.width, c.height, c.K, c.dist, np.eye(3), np.zeros(3))], T_world_board
 
 
 def calibrate_mrcal(views: dict[str, list[View]], board: BoardSpec, size: tuple[int, int], focal_guess: float,
@@ -114,18 +114,18 @@ def calibrate_mrcal(views: dict[str, list[View]], board: BoardSpec, size: tuple[
 
 
 def _solve_seeded(views: dict[str, list[View]], board: BoardSpec, lensmodel: str, seed: list[Camera],
-                  seed_boards: dict[str, np.ndarray]) -> MrcalResult:
+                  T_world_board: dict[str, np.ndarray]) -> MrcalResult:
     w, h = grid_size(board)
     # mrcal's board frame has corner (row i, column j) at (j, i, 0) * spacing; ours is offset to corner 0
-    board_from_mrcal = pose_from_rt(np.zeros(3), board.object_points()[0])
+    T_board_mrcalboard = T_from_rvec_tvec(np.zeros(3), board.object_points()[0])
     n_dist = int(lensmodel.rsplit("OPENCV", 1)[1])
-    ref = seed[0].pose  # mrcal's reference frame is its first camera
+    T_ref_world = seed[0].T_cam_world  # mrcal's reference frame is its first camera
     intrinsics = np.array([[*c.K[[0, 1, 0, 1], [0, 1, 2, 2]], *np.pad(c.dist, (0, n_dist))[:n_dist]] for c in seed])
-    extrinsics = np.array([rt_from_pose(c.pose @ np.linalg.inv(ref)) for c in seed[1:]]).reshape(-1, 6)
-    seen = [(ci, v) for ci, c in enumerate(seed) for v in views[c.id] if v.name in seed_boards and len(v.detection)]
+    extrinsics = rt6_from_T(np.array([c.T_cam_world @ np.linalg.inv(T_ref_world) for c in seed[1:]]).reshape(-1, 4, 4))
+    seen = [(ci, v) for ci, c in enumerate(seed) for v in views[c.id] if v.name in T_world_board and len(v.detection)]
     captures = sorted({v.name for _, v in seen})
     frame_of = {n: i for i, n in enumerate(captures)}
-    frames = np.array([rt_from_pose(ref @ seed_boards[n] @ board_from_mrcal) for n in captures])
+    frames = rt6_from_T(np.array([T_ref_world @ T_world_board[n] @ T_board_mrcalboard for n in captures]))
     seen.sort(key=lambda o: (frame_of[o[1].name], o[0]))  # mrcal wants the observations ordered by frame
     observations = np.zeros((len(seen), h * w, 3))
     observations[..., 2] = -1.0  # not detected: mrcal skips weights < 0
@@ -142,14 +142,14 @@ def _solve_seeded(views: dict[str, list[View]], board: BoardSpec, lensmodel: str
                               check=False)
         if proc.returncode != 0:
             last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else f"exit {proc.returncode}"
-            raise UserError(f"mrcal.optimize failed: {last}")
+            raise CalibrationError(f"mrcal.optimize failed: {last}")
         with np.load(solution) as f:
             out = dict(f)
     cameras = []
     for ci, cam in enumerate(seed):
         fx, fy, cx, cy, *dist = out["intrinsics"][ci]
-        rt = out["extrinsics_rt_fromref"][ci - 1] if ci else np.zeros(6)
-        T = pose_from_rt(rt[:3], rt[3:]) @ ref  # back into the seed's world frame
+        rt6_cam_ref = out["extrinsics_rt_fromref"][ci - 1] if ci else np.zeros(6)
+        T = T_from_rt6(rt6_cam_ref) @ T_ref_world  # back into the seed's world frame
         cameras.append(Camera(cam.id, cam.width, cam.height, np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]]),
                               np.array(dist), T[:3, :3], T[:3, 3]))
     inliers = out["weights"] > 0
@@ -164,7 +164,7 @@ def _solve_seeded(views: dict[str, list[View]], board: BoardSpec, lensmodel: str
 def _solve(views: dict[str, list[View]], board: BoardSpec, size: tuple[int, int], focal_guess: float,
            lensmodel: str) -> MrcalResult:
     if shutil.which(TOOL) is None:
-        raise UserError(f"{TOOL} not found: install the Debian package mrcal (`make setup` does so as root)")
+        raise CalibrationError(f"{TOOL} not found: install the Debian package mrcal (`make setup` does so as root)")
     w, h = grid_size(board)
     with tempfile.TemporaryDirectory(prefix="fs-mrcal-") as tmp:
         corners = Path(tmp) / "corners.vnl"
@@ -175,7 +175,8 @@ def _solve(views: dict[str, list[View]], board: BoardSpec, size: tuple[int, int]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         log = proc.stdout + proc.stderr
         if proc.returncode != 0:
-            raise UserError(f"{TOOL} failed (exit {proc.returncode}): {log.strip().splitlines()[-1] if log.strip() else ''}")
+            raise CalibrationError(f"{TOOL} failed (exit {proc.returncode}): "
+                                   f"{log.strip().splitlines()[-1] if log.strip() else ''}")
         models = sorted(Path(tmp).glob("*.cameramodel"))
         cameras = [read_cameramodel(m, cam) for m, cam in zip(models, views)]
     rms = float(re.findall(r"## RMS error: ([\d.eE+-]+)", log)[-1]) * 2**0.5

@@ -17,11 +17,11 @@ import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 from scipy.sparse import csr_matrix
 
-from pipeline.errors import UserError
-
 from .boards import BoardSpec
-from .camera import Camera, pose_from_rt, rt_from_pose
+from .camera import Camera
+from .errors import CalibrationError
 from .intrinsics import IntrinsicResult
+from .poses import T_from_rt6, T_from_rvec_tvec, rt6_from_T
 
 
 def spanning_tree(cameras: list[str], shared: dict[tuple[str, str], int]) -> list[tuple[str, str]]:
@@ -35,8 +35,8 @@ def spanning_tree(cameras: list[str], shared: dict[tuple[str, str], int]) -> lis
                     best = (p, c, n)
         if best is None:
             missing = [c for c in cameras if c not in inside]
-            raise UserError(f"camera {missing[0]} never shares a board capture with {', '.join(sorted(inside))}: "
-                            "the rig cannot be connected; record captures that it sees together with its neighbours")
+            raise CalibrationError(f"camera {missing[0]} never shares a board capture with {', '.join(sorted(inside))}: "
+                                   "the rig cannot be connected; record captures that it sees together with its neighbours")
         inside.add(best[1])
         edges.append((best[0], best[1]))
     return edges
@@ -79,7 +79,7 @@ def robust_least_squares(residual: Callable[[np.ndarray], np.ndarray], jacobian:
 @dataclass
 class RigResult:
     cameras: list[Camera]
-    board_poses: dict[str, np.ndarray]  # capture -> board-to-world 4x4
+    T_world_board: dict[str, np.ndarray]  # capture -> 4x4 board-to-world
     residuals: dict[tuple[str, str], np.ndarray]  # (camera, capture) -> (N, 2) observed - projected
     points: dict[tuple[str, str], np.ndarray]  # (camera, capture) -> (N, 2) the observed pixels
     rms: float
@@ -91,24 +91,26 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     """results: per camera; observations: (camera, capture) -> (corner ids, pixels). With refine_intrinsics,
     fx, fy, cx, cy and the distortion coefficients indexed by `free_dist` (default: all) are refined too."""
     names = list(results)
-    poses = {c: {v: pose_from_rt(r, t) for v, r, t in zip(res.views, res.rvecs, res.tvecs)} for c, res in results.items()}
-    shared = {(a, b): len(set(poses[a]) & set(poses[b])) for i, a in enumerate(names) for b in names[i + 1:]}
+    # camera -> capture -> board-to-camera, from each camera's intrinsic solve
+    T_cam_board = {c: dict(zip(res.views, T_from_rvec_tvec(np.array(res.rvecs), np.array(res.tvecs))))
+                   for c, res in results.items()}
+    shared = {(a, b): len(set(T_cam_board[a]) & set(T_cam_board[b])) for i, a in enumerate(names) for b in names[i + 1:]}
     tree = spanning_tree(names, shared)
-    cam_world = {names[0]: np.eye(4)}  # world-to-camera
+    T_cam_world = {names[0]: np.eye(4)}  # the first camera defines the world frame
     for parent, child in tree:
-        common = sorted(set(poses[parent]) & set(poses[child]))
-        # T_child = T_board->child @ inv(T_board->parent) @ T_parent; averaged over the shared captures
-        estimates = [poses[child][v] @ np.linalg.inv(poses[parent][v]) @ cam_world[parent] for v in common]
-        rvecs = np.array([rt_from_pose(E)[:3] for E in estimates])
-        tvecs = np.array([E[:3, 3] for E in estimates])
-        cam_world[child] = pose_from_rt(np.median(rvecs, 0), np.median(tvecs, 0))
-    captures = sorted({v for c, v in observations if c in poses and v in poses[c]})  # board poses with corners
-    board_world = {}
+        common = sorted(set(T_cam_board[parent]) & set(T_cam_board[child]))
+        # T_child_world = T_child_board @ T_board_parent @ T_parent_world, averaged over the shared captures
+        estimates = np.array([T_cam_board[child][v] @ np.linalg.inv(T_cam_board[parent][v]) @ T_cam_world[parent]
+                              for v in common])
+        T_cam_world[child] = T_from_rt6(np.median(rt6_from_T(estimates), 0))
+    # board poses with corners
+    captures = sorted({v for c, v in observations if c in T_cam_board and v in T_cam_board[c]})
+    T_world_board = {}
     for v in captures:
         # from the camera that saw most of it: a pose from a few corners at an image edge can be far off
-        best = max((c for c in names if v in poses[c]), key=lambda c: len(observations.get((c, v), ((),))[0]))
-        board_world[v] = np.linalg.inv(cam_world[best]) @ poses[best][v]
-    obs = [(c, v, ids, px) for (c, v), (ids, px) in observations.items() if v in board_world and c in cam_world]
+        best = max((c for c in names if v in T_cam_board[c]), key=lambda c: len(observations.get((c, v), ((),))[0]))
+        T_world_board[v] = np.linalg.inv(T_cam_world[best]) @ T_cam_board[best][v]
+    obs = [(c, v, ids, px) for (c, v), (ids, px) in observations.items() if v in T_world_board and c in T_cam_world]
     obj = board.object_points()
     cams = {c: results[c].camera for c in names}
     n_cam, n_board = len(names), len(captures)
@@ -116,8 +118,9 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     free = list(range(len(cams[names[0]].dist))) if free_dist is None else list(free_dist)
     n_intr = 4 + len(free) if refine_intrinsics else 0
     n_ext, n_bp = 6 * (n_cam - 1), 6 * n_board
-    x0 = np.concatenate([np.concatenate([rt_from_pose(cam_world[c]) for c in names[1:]]) if n_cam > 1 else np.zeros(0),
-                         np.concatenate([rt_from_pose(board_world[v]) for v in captures])])
+    # parameters: rt6 of every camera but the first (world to camera), rt6 of every board (board to world)
+    x0 = np.concatenate([rt6_from_T(np.array([T_cam_world[c] for c in names[1:]]).reshape(-1, 4, 4)).ravel(),
+                         rt6_from_T(np.array([T_world_board[v] for v in captures])).ravel()])
     if refine_intrinsics:
         x0 = np.concatenate([x0, np.concatenate([[c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2], *c.dist[free]]
                                                  for c in cams.values()])])
@@ -191,11 +194,11 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
         k += len(ids)
     for i, c in enumerate(names):
         K, dist = intrinsics_of(i, intr)
-        T = pose_from_rt(ext[i, :3], ext[i, 3:])
+        T = T_from_rt6(ext[i])
         mine = [residuals[key] for key in residuals if key[0] == c]
         rms = float(np.sqrt((np.concatenate(mine) ** 2).sum(1).mean())) if mine else None
         out_cams.append(Camera(c, cams[c].width, cams[c].height, K, np.asarray(dist), T[:3, :3], T[:3, 3], rms_px=rms))
-    boards = {v: pose_from_rt(bp[j, :3], bp[j, 3:]) for v, j in board_index.items()}
+    boards = {v: T_from_rt6(bp[j]) for v, j in board_index.items()}
     return RigResult(out_cams, boards, residuals, points, float(np.sqrt((r**2).sum(1).mean())), tree)
 
 

@@ -1,4 +1,5 @@
-"""The one accessor for a synthetic recording's ground truth; stages use it only to compute metrics."""
+"""The one accessor for a synthetic recording's ground truth; stages use it only to compute metrics.
+Poses as in docs/conventions.md (calibration.poses converts)."""
 
 from __future__ import annotations
 
@@ -21,7 +22,10 @@ class GroundTruth:
         return {c["id"]: Camera.from_json(c) for c in data["cameras"]}
 
     def take(self, name: str) -> dict[str, np.ndarray]:
-        """weights (T, controls), pose (T, 6), landmarks3d (T, 68, 3), landmarks2d (T, cameras, 68, 2), labels (T,)."""
+        """weights (T, controls), pose (T, 6), landmarks3d (T, 68, 3), landmarks2d (T, cameras, 68, 2), labels (T,).
+
+        `pose` is the head's pose6 per frame: `T_from_pose6(pose[f])` is T_world_face, which takes the face
+        rig's deformed vertices into the world (landmarks3d)."""
         with np.load(self.folder / f"{name}.npz") as data:
             return {k: data[k] for k in data.files}
 
@@ -29,7 +33,8 @@ class GroundTruth:
         return json.loads((self.folder / f"{name}.labels.json").read_text())
 
     @cached_property
-    def board_poses(self) -> list[np.ndarray]:
+    def T_world_board(self) -> list[np.ndarray]:
+        """Per board capture (its number), the board-to-world 4x4."""
         return [np.array(T) for T in json.loads((self.folder / "board_poses.json").read_text())["poses"]]
 
 

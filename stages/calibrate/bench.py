@@ -39,8 +39,8 @@ def calibrate_benchmarks() -> list[Result]:
         m = calibrate_mrcal(rig.views, rig.board, size, float(cal.cameras[0].K[0, 0]), mrcal_lensmodel(rig.coefficients),
                             seed_from(cal))
         errors = ground_truth_errors(m.cameras, truth)
-        details = {"method": m.method, "rms_px": m.rms, "converged": m.rms < 10 * cal.rig.rms, "outliers": m.outliers, "joint": m.joint,
-                   "focal_err_pct": errors["focal_err_pct"]}
+        details = {"method": m.method, "rms_px": m.rms, "converged": m.rms < 10 * cal.rig.rms, "outliers": m.outliers,
+                   "joint": m.joint, "focal_err_pct": errors["focal_err_pct"]}
         if m.joint:
             details.update(errors)
     except CalibrationError as exc:

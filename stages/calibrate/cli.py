@@ -5,12 +5,16 @@ from __future__ import annotations
 import argparse
 import html
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
+from pydantic import ValidationError
 
+from calibration.errors import CalibrationError
 from pipeline.errors import UserError
+
+from .params import CalibrateParams, choices
 
 
 def _capture_names(paths: list[Path]) -> dict[str, Path]:
@@ -26,14 +30,40 @@ def _capture_names(paths: list[Path]) -> dict[str, Path]:
     return out
 
 
+def _params(args: argparse.Namespace) -> CalibrateParams:
+    """The command's options through the calibrate stage's model: the same choices, bounds and defaults."""
+    try:
+        return CalibrateParams(backend=args.backend, coefficients=args.coefficients, outlier_sigma=args.outlier_sigma,
+                               min_views=args.min_views, compare_mrcal=args.compare_mrcal, refine_intrinsics=False,
+                               cross_validate=True)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        raise UserError(f"--{str(err['loc'][0]).replace('_', '-')}: {err['msg']}") from None
+
+
 def calibrate_images(args: argparse.Namespace) -> int:
+    try:
+        return _calibrate_images(args)
+    except CalibrationError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _calibrate_images(args: argparse.Namespace) -> int:
     from calibration.boards import parse_board
-    from calibration.exports import (mrcal_lensmodel, write_cameramodel, write_cameras_json, write_colmap,
-                                     write_opencv_yaml)
-    from calibration.pipeline import CameraImages, calibrate, cross_validate, detect_all
-    from calibration.report import write_backend_difference, write_figures
+    from calibration.exports import (
+        cameramodel_lensmodel,
+        mrcal_lensmodel,
+        write_cameramodel,
+        write_cameras_json,
+        write_colmap,
+        write_opencv_yaml,
+    )
+    from calibration.solve import CameraImages, calibrate, cross_validate, detect_all
     from pipeline.context import Report
 
+    from .report import write_backend_difference, write_figures
+
+    params = _params(args)
     board = parse_board(args.board)
     if args.pair:
         if not args.right:
@@ -49,10 +79,10 @@ def calibrate_images(args: argparse.Namespace) -> int:
             if not path.is_file():
                 raise UserError(f"{path}: no such image")
     views, sizes, failed = detect_all(cams, board)
-    cal = calibrate(views, sizes, board, args.coefficients, args.outlier_sigma, joint=len(cams) > 1,
-                    refine_intrinsics=False, min_views=args.min_views)
+    cal = calibrate(views, sizes, board, params.coefficients, params.outlier_sigma, joint=len(cams) > 1,
+                    refine_intrinsics=False, min_views=params.min_views)
     cameras = cal.cameras
-    summary = {"board": board.text, "coefficients": args.coefficients,
+    summary = {"board": board.text, "coefficients": params.coefficients,
                "cameras": {c.id: {"fx": c.K[0, 0], "fy": c.K[1, 1], "cx": c.K[0, 2], "cy": c.K[1, 2],
                                   "dist": c.dist.tolist(), "rms_px": cal.intrinsics[c.id].rms,
                                   "worst_px": cal.intrinsics[c.id].worst, "views": len(cal.intrinsics[c.id].views),
@@ -61,14 +91,14 @@ def calibrate_images(args: argparse.Namespace) -> int:
         summary["stereo"] = {"rms_px": cal.rig.rms, "t_right_from_left": cameras[1].t.tolist(),
                              "baseline": float(np.linalg.norm(cameras[1].t)),
                              "rotation_deg": float(np.degrees(np.linalg.norm(cameras[1].rvec)))}
-    if args.backend == "mrcal" or args.compare_mrcal:
+    if params.backend == "mrcal" or params.compare_mrcal:
         from calibration.mrcal_backend import calibrate_mrcal, seed_from
 
-        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), mrcal_lensmodel(args.coefficients),
+        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), mrcal_lensmodel(params.coefficients),
                             seed_from(cal))
         summary["mrcal"] = {"method": m.method, "rms_px": m.rms, "worst_px": m.worst, "outliers": m.outliers, "points": m.points,
                             "fx": [c.K[0, 0] for c in m.cameras]}
-        if args.backend == "mrcal":
+        if params.backend == "mrcal":
             cameras = m.cameras
         mrcal_cameras = m.cameras
     else:
@@ -79,10 +109,11 @@ def calibrate_images(args: argparse.Namespace) -> int:
     write_opencv_yaml(out / "cameras.yaml", cameras)
     write_colmap(out / "colmap", cameras)
     for c in cameras:
-        write_cameramodel(out / f"{c.id}.cameramodel", c)
+        if cameramodel_lensmodel(c.dist) is not None:  # mrcal has no tilted-sensor model
+            write_cameramodel(out / f"{c.id}.cameramodel", c)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     report = Report(out)
-    write_figures(report, cal, cross_validate(views, sizes, board, args.coefficients, args.outlier_sigma))
+    write_figures(report, cal, cross_validate(views, sizes, board, params.coefficients, params.outlier_sigma))
     if mrcal_cameras is not None:
         write_backend_difference(report, cal.cameras, mrcal_cameras)
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v['fx']:.3f}</td><td>{v['cx']:.3f}</td><td>{v['cy']:.3f}</td>"
@@ -101,11 +132,15 @@ def add_commands(sub: argparse._SubParsersAction) -> dict[str, Callable[[argpars
     p = sub.add_parser("calibrate-images", help="calibrate one camera (or a stereo pair) from board photos")
     p.add_argument("--board", required=True, help="e.g. chessboard:9x6:25mm or charuco:5x7:40mm:30mm:DICT_6X6_250")
     p.add_argument("--out", required=True)
-    p.add_argument("--coefficients", type=int, choices=(3, 4, 5, 8, 12, 14), default=8)
-    p.add_argument("--outlier-sigma", type=float, default=4.0, help="0 keeps every corner")
-    p.add_argument("--min-views", type=int, default=4)
-    p.add_argument("--backend", choices=("opencv", "mrcal"), default="opencv")
-    p.add_argument("--compare-mrcal", action="store_true")
+    fields = CalibrateParams.model_fields
+    p.add_argument("--coefficients", type=int, choices=choices("coefficients"), default=fields["coefficients"].default,
+                   help=fields["coefficients"].description)
+    p.add_argument("--outlier-sigma", type=float, default=fields["outlier_sigma"].default,
+                   help=fields["outlier_sigma"].description)
+    p.add_argument("--min-views", type=int, default=fields["min_views"].default, help=fields["min_views"].description)
+    p.add_argument("--backend", choices=choices("backend"), default=fields["backend"].default,
+                   help=fields["backend"].description)
+    p.add_argument("--compare-mrcal", action="store_true", help=fields["compare_mrcal"].description)
     p.add_argument("--pair", nargs="+", metavar="LEFT", help="left images of a stereo pair (with --right)")
     p.add_argument("--right", nargs="+", metavar="RIGHT")
     p.add_argument("images", nargs="*", metavar="IMAGE")

@@ -7,7 +7,7 @@ from typing import Literal, get_args
 from pydantic import BaseModel, ConfigDict, Field
 
 Backend = Literal["opencv", "mrcal"]
-# OpenCV's distortion models by coefficient count; 3 (k1 k2 k3) and 4 (k1 k2 p1 p2) are restricted 5-models.
+# OpenCV's distortion models by coefficient count; 3 (k1 p1 p2) and 4 (k1 k2 p1 p2) are restricted 5-models.
 Coefficients = Literal[3, 4, 5, 8, 12, 14]
 
 

@@ -29,19 +29,19 @@ class RigCaptures:
 
 def rig_captures(preset: Path) -> RigCaptures:
     from stages.capture.render import Renderer
-    from stages.capture.studio import make_rig
+    from stages.capture.studio import make_camera_rig
     from stages.capture.synthetic import SyntheticSpec, board_captures, board_poses
 
     params = yaml.safe_load(preset.read_text())["params"]
     spec = SyntheticSpec.model_validate(params["capture"]["synthetic"])
     seed = params["capture"].get("seed", 0)
     rng = np.random.default_rng(seed)
-    cameras = make_rig(spec.studio, rng)
+    cameras = make_camera_rig(spec.studio, rng)
     board = parse_board(spec.board)
-    poses = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
+    T_world_board = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
     views: dict[str, list[View]] = {c.id: [] for c in cameras}
     detect_s = 0.0
-    for n, cam, rgb in board_captures(spec, cameras, Renderer(supersample=spec.supersample), poses, seed):
+    for n, cam, rgb in board_captures(spec, cameras, Renderer(supersample=spec.supersample), T_world_board, seed):
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
         t0 = time.perf_counter()
         detection = detect(board, gray)
@@ -50,4 +50,4 @@ def rig_captures(preset: Path) -> RigCaptures:
             views[cam.id].append(View(f"{n:03d}", detection))
     coefficients = params.get("calibrate", {}).get("coefficients", 8)
     return RigCaptures(cameras, board, views, {c.id: (c.width, c.height) for c in cameras}, coefficients,
-                       detect_s / (len(poses) * len(cameras)))
+                       detect_s / (len(T_world_board) * len(cameras)))

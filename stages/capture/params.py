@@ -18,7 +18,7 @@ class CaptureParams(BaseModel):
     synthetic: SyntheticSpec | None = Field(None, description="the synthetic recording's recipe (mode synthetic)")
 
     @model_validator(mode="after")
-    def _recipe_for_synthetic(self) -> "CaptureParams":
+    def _recipe_for_synthetic(self) -> CaptureParams:
         if self.mode == "synthetic" and self.synthetic is None:
             raise ValueError("mode 'synthetic' needs a `synthetic` recipe (at least `studio: {rings: [...]}`)")
         return self

@@ -1,7 +1,7 @@
 """The synthetic actor's performance: German weather words and expression performances, frame by frame.
 
 Words become DISC phonemes (a small hand-written lexicon), phonemes become visemes (the label table),
-and visemes become rig controls blended with Cohen-Massaro dominance functions, so each viseme's
+and visemes become face rig controls blended with Cohen-Massaro dominance functions, so each viseme's
 shape depends on its neighbours (coarticulation). Each sequence gets its own style (articulation
 strength, speed, smile with or without teeth), timings jitter, and the head moves slightly.
 """
@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict
 
 from stages.labels import LabelTable
 
-from .rig import CONTROLS
+from .face_rig import CONTROLS
 
 # Weather-forecast vocabulary in CELEX DISC (one character per phoneme).
 LEXICON = {
@@ -24,7 +24,7 @@ LEXICON = {
     "Grad": "grat", "Sturm": "StUrm", "Wetter": "vEt@r", "Luft": "lUft", "Süden": "zyd@n", "Osten": "Ost@n",
 }
 
-# Rig controls at the peak of each viseme and expression.
+# Face rig controls at the peak of each viseme and expression.
 VISEME_SHAPES: dict[str, dict[str, float]] = {
     "P": {"lip_press": 1.0},
     "T": {"jaw_open": 0.15, "tongue_up": 0.8, "lip_stretch": 0.2},
@@ -53,7 +53,7 @@ EXPRESSION_SHAPES: dict[str, dict[str, float]] = {
 }
 VOWELS = set("aeiouyIEOUY&Q@")
 
-# The procedural rig's controls on an ARKit-style rig (ICT-FaceKit and most production rigs).
+# The procedural face rig's controls on an ARKit-style face rig (ICT-FaceKit and most production rigs).
 ARKIT_CONTROLS: dict[str, dict[str, float]] = {
     "jaw_open": {"jawOpen": 1.0},
     "lip_round": {"mouthFunnel": 0.7, "mouthPucker": 0.5},
@@ -98,7 +98,7 @@ class Segment:
 class Take:
     name: str
     weights: np.ndarray  # (T, len(CONTROLS))
-    pose: np.ndarray  # (T, 6): translation (m), axis-angle (rad), model to world
+    pose: np.ndarray  # (T, 6) pose6 of the face frame in the world: translation (m), axis-angle (rad)
     segments: list[Segment] = field(default_factory=list)
     sequences: list[dict] = field(default_factory=list)
 

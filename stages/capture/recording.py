@@ -13,13 +13,12 @@ Ingest decodes every video once into the frame store, `frames/<take>/<camera>/<f
 
 from __future__ import annotations
 
-import json
 import re
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -27,13 +26,18 @@ import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 from calibration.boards import parse_board
+from calibration.errors import CalibrationError
 from pipeline.errors import UserError
+
+from .session import Session
 
 TAKE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 
 
-class Session(BaseModel):
+class StudioSession(BaseModel):
+    """The studio's session.yaml."""
+
     model_config = ConfigDict(extra="forbid")
     actor: str
     fps: float
@@ -50,7 +54,7 @@ class Session(BaseModel):
         return value
 
 
-def read_session(root: Path) -> Session:
+def read_session(root: Path) -> StudioSession:
     path = root / "session.yaml"
     if not path.exists():
         raise UserError(f"{path}: missing: a recording starts with session.yaml (actor, fps, cameras, resolution, board)")
@@ -62,11 +66,11 @@ def read_session(root: Path) -> Session:
         raise UserError(f"{path}: no board spec: add e.g. `board: charuco:5x7:40mm:30mm:DICT_6X6_250` "
                         "naming the calibration board that calib/ shows")
     try:
-        session = Session.model_validate(data)
+        session = StudioSession.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
         raise UserError(f"{path}: {'.'.join(map(str, err['loc']))}: {err['msg']}") from None
-    except UserError as exc:
+    except CalibrationError as exc:  # the board spec, from the validator
         raise UserError(f"{path}: {exc}") from None
     if len(set(session.cameras)) != len(session.cameras):
         dup = next(c for c in session.cameras if session.cameras.count(c) > 1)
@@ -82,7 +86,7 @@ class TakeSource:
     videos: dict[str, Path]  # camera -> mp4 or folder of PNGs
 
 
-def _take_sources(root: Path, session: Session) -> list[TakeSource]:
+def _take_sources(root: Path, session: StudioSession) -> list[TakeSource]:
     takes_dir = root / "takes"
     if not takes_dir.is_dir():
         raise UserError(f"{takes_dir}: missing: a recording needs takes/<take>/<camera>.mp4")
@@ -135,7 +139,7 @@ def _frames_of(path: Path) -> list[Path]:
 @dataclass
 class ValidatedRecording:
     root: Path
-    session: Session
+    session: StudioSession
     takes: list[TakeSource]
     frame_counts: dict[str, int]
 
@@ -219,7 +223,8 @@ def _copy_frames(path: Path, out_dir: Path) -> int:
 
 def ingest(recording: ValidatedRecording, out: Path, workers: int = 2,
            progress: Callable[[int], None] | None = None) -> dict:
-    """Decode every take and camera into out/frames, copy board captures to out/calib; returns session.json."""
+    """Decode every take and camera into out/frames, copy board captures to out/calib, write out/session.json;
+    returns its content (`Session.to_json()`)."""
     jobs = [(take.name, cam, path) for take in recording.takes for cam, path in take.videos.items()]
 
     def one(job: tuple[str, str, Path]) -> int:
@@ -232,7 +237,7 @@ def ingest(recording: ValidatedRecording, out: Path, workers: int = 2,
 
     with ThreadPoolExecutor(max_workers=workers) as pool:
         list(pool.map(one, jobs))
-    captures: dict[str, list[str]] = {}
+    captures: dict[str, tuple[str, ...]] = {}  # camera -> board capture file names
     for cam in recording.session.cameras:
         folder = recording.root / "calib" / cam
         names = sorted(p.name for p in folder.glob("*.png")) if folder.is_dir() else []
@@ -242,15 +247,14 @@ def ingest(recording: ValidatedRecording, out: Path, workers: int = 2,
                 raise UserError(f"{folder / name}: unreadable board capture")
             (out / "calib" / cam).mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(out / "calib" / cam / name), img, PNG_PARAMS)
-        captures[cam] = names
+        captures[cam] = tuple(names)
     s = recording.session
     scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[s.units]
-    session = {"actor": s.actor, "fps": s.fps, "units": "m", "source_units_scale": scale, "cameras": s.cameras,
-               "resolution": list(s.resolution), "board": s.board,
-               "takes": {t.name: recording.frame_counts[t.name] for t in recording.takes},
-               "board_captures": captures}
-    (out / "session.json").write_text(json.dumps(session, indent=1))
-    return session
+    session = Session(actor=s.actor, fps=s.fps, units="m", source_units_scale=scale, cameras=tuple(s.cameras),
+                      resolution=s.resolution, board=s.board,
+                      takes={t.name: recording.frame_counts[t.name] for t in recording.takes}, board_captures=captures)
+    session.save(out)
+    return session.to_json()
 
 
 def fps_fraction(fps: float) -> Fraction:

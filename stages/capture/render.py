@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .studio import Camera
+from calibration.camera import Camera
 
 VERTEX_SHADER = """
 #version 330
@@ -135,7 +135,7 @@ def supersampled_K(K: np.ndarray, s: int) -> np.ndarray:
 class Mesh:
     """A triangle mesh on the GPU: fixed faces and UVs, positions and normals updated per frame."""
 
-    def __init__(self, renderer: "Renderer", faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray,
+    def __init__(self, renderer: Renderer, faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray,
                  material: Material, n_vertices: int, anisotropy: float = 16.0):
         ctx = renderer.ctx
         self.faces = faces
@@ -192,9 +192,7 @@ class Renderer:
         self.ctx.enable(moderngl.DEPTH_TEST | moderngl.CULL_FACE)
         self.ctx.front_face = "ccw"
         proj = projection_from_K(supersampled_K(view.K_virtual, s), w, h)
-        world_to_cam = np.eye(4)
-        world_to_cam[:3, :3], world_to_cam[:3, 3] = camera.R, camera.t
-        mvp = proj @ world_to_cam
+        mvp = proj @ camera.T_cam_world
         self.program["mvp"].write(mvp.T.astype("f4").tobytes())
         self.program["eye"].value = tuple(camera.centre)
         for mesh in meshes:

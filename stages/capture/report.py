@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import detect, parse_board
+from calibration.poses import transform_points
 from pipeline.context import StageContext
 from stages.ground_truth import GroundTruth, ground_truth
 
@@ -99,8 +100,7 @@ def board_sheet(out: Path, session: dict, gt: GroundTruth | None, max_cams: int 
             det = detect(board, cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
             found += len(det) > 0
             if gt is not None and len(det):
-                T = gt.board_poses[int(Path(name).stem)]
-                world = object_points[det.ids] @ T[:3, :3].T + T[:3, 3]
+                world = transform_points(gt.T_world_board[int(Path(name).stem)], object_points[det.ids])
                 errors.append(gt.cameras[cam].project(world) - det.corners)
             if cam in shown and k < max_caps:
                 vis = img.copy()

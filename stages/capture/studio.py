@@ -1,8 +1,9 @@
 """The synthetic studio's camera rig: pairs of cameras in rings (low, eye level, high), after the paper.
 
-Every camera has its own intrinsics with real lens distortion (OpenCV 5-coefficient model) and its
-own colour gains. Conventions: OpenCV cameras (x right, y down, z forward), world-to-camera R, t,
-pixel centres at integer coordinates, metres.
+Every camera has its own intrinsics with real lens distortion (OpenCV's k1 k2 p1 p2, k3 = 0) and its
+own colour gains. Conventions (docs/conventions.md): OpenCV cameras (x right, y down, z forward),
+world-to-camera R, t, pixel centres at integer coordinates, metres; the world frame is the face frame
+at head pose zero (x to the actor's left, y up, z out of the face).
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ class RingSpec(BaseModel):
     azimuths_deg: list[float]
 
 
-class RigSpec(BaseModel):
+class CameraRigSpec(BaseModel):
+    """The studio's cameras: rings of camera pairs around the actor."""
+
     model_config = ConfigDict(extra="forbid")
     rings: list[RingSpec]
     distance: float = 1.0  # metres from the head centre
@@ -50,7 +53,8 @@ def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = WORLD_UP) -
     return R, -R @ centre
 
 
-def make_rig(spec: RigSpec, rng: np.random.Generator, target: np.ndarray = ACTOR_CENTRE) -> list[Camera]:
+def make_camera_rig(spec: CameraRigSpec, rng: np.random.Generator, target: np.ndarray = ACTOR_CENTRE) -> list[Camera]:
+    """The cameras of `spec`, each pair looking at `target`, their intrinsics and gains drawn from `rng`."""
     cameras = []
     for ring in spec.rings:
         name = "eye" if ring.elevation_deg == 0 else ("high" if ring.elevation_deg > 0 else "low")
@@ -62,7 +66,8 @@ def make_rig(spec: RigSpec, rng: np.random.Generator, target: np.ndarray = ACTOR
                 centre = target + spec.distance * direction + side * spec.baseline / 2 * tangent
                 R, t = look_at(centre, target)
                 f = spec.focal_px * (1 + rng.uniform(-spec.focal_jitter, spec.focal_jitter))
-                K = np.array([[f * (1 + rng.uniform(-0.002, 0.002)), 0, (spec.width - 1) / 2 + rng.uniform(-1, 1) * spec.centre_jitter_px],
+                K = np.array([[f * (1 + rng.uniform(-0.002, 0.002)), 0,
+                               (spec.width - 1) / 2 + rng.uniform(-1, 1) * spec.centre_jitter_px],
                               [0, f, (spec.height - 1) / 2 + rng.uniform(-1, 1) * spec.centre_jitter_px],
                               [0, 0, 1]])
                 dist = np.array([rng.uniform(*spec.k1_range), rng.uniform(*spec.k2_range),
@@ -71,14 +76,3 @@ def make_rig(spec: RigSpec, rng: np.random.Generator, target: np.ndarray = ACTOR
                 cam_id = f"{name}_{'m' if az < 0 else 'p'}{abs(az):03.0f}_{letter}"
                 cameras.append(Camera(cam_id, spec.width, spec.height, K, dist, R, t, gain))
     return cameras
-
-
-def axis_angle_matrix(rvec: np.ndarray) -> np.ndarray:
-    import cv2
-
-    return cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
-
-
-def pose_matrix(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A 6-D rigid pose (translation 3, axis-angle 3) as rotation matrix and translation (model to world)."""
-    return axis_angle_matrix(pose[3:6]), np.asarray(pose[:3], dtype=np.float64)

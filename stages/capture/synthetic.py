@@ -1,44 +1,48 @@
 """The synthetic studio: renders a recording, in the studio's own layout, with exact ground truth.
 
-It writes what a studio delivers (session.yaml, calib/, takes/*.mp4, annotations/, rig/) plus
-ground_truth/ (cameras, per-frame pose and rig weights, 2-D and 3-D landmarks, board poses, label
-tracks). The capture stage then ingests that folder exactly as it ingests a real recording.
+It writes what a studio delivers (session.yaml, calib/, takes/*.mp4, annotations/, rig/: the face rig)
+plus ground_truth/ (cameras, per-frame head pose and face rig weights, 2-D and 3-D landmarks, board poses,
+label tracks). The capture stage then ingests that folder exactly as it ingests a real recording.
+Poses follow docs/conventions.md: a frame's head pose is a pose6 of the face frame in the world
+(`T_from_pose6(pose)` is T_world_face), board poses are 4x4 T_world_board.
 """
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from calibration.boards import BoardSpec, parse_board
 from calibration.camera import Camera
+from calibration.errors import CalibrationError
+from calibration.poses import R_from_axis_angle, T_from_pose6, T_from_R_t, transform_points
 from pipeline.errors import UserError
 from stages.annotation_files import Interval, write_eaf, write_textgrid
 from stages.labels import LabelTable
 
+from .face_rig import CONTROLS, FaceRig, load_face_rig, procedural_head, write_face_rig
 from .performance import ARKIT_CONTROLS, ScriptSpec, Take, build_script, frame_labels
 from .render import Material, Renderer, sensor
-from .rig import CONTROLS, Rig, load_rig, procedural_head, write_rig
-from .studio import RigSpec, look_at, make_rig, pose_matrix
+from .studio import CameraRigSpec, look_at, make_camera_rig
 
 BACKGROUND = (0.36, 0.38, 0.41)
 
 
-class SuppliedRig(BaseModel):
-    """How to drive a rig the dataset brings (source `rig`) instead of the procedural head."""
+class SuppliedFaceRig(BaseModel):
+    """How to drive a face rig the dataset brings (source `actor_rig`) instead of the procedural head."""
 
     model_config = ConfigDict(extra="forbid")
     neutral: str = "neutral.obj"
     targets: str = "targets/*.obj"
     exclude: list[str] = []
-    landmarks: list[int] = []  # empty: the rig folder's landmarks.json
+    landmarks: list[int] = []  # empty: the face rig folder's landmarks.json
     scale: float = 1.0  # to metres
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)  # metres, added after scaling
     controls: dict[str, dict[str, float]] = Field(default_factory=lambda: dict(ARKIT_CONTROLS))
@@ -50,8 +54,8 @@ class SyntheticSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     actor: str = "synthetic-actor"
-    rig: SuppliedRig | None = None
-    studio: RigSpec
+    face_rig: SuppliedFaceRig | None = None
+    studio: CameraRigSpec
     script: ScriptSpec = Field(default_factory=ScriptSpec)
     # A fine board that overfills the narrow lenses (more corners per image) with markers at 0.6 of the
     # square, which leave the corner refinement room (docs/stages/calibrate.md measures both).
@@ -63,25 +67,31 @@ class SyntheticSpec(BaseModel):
     supersample: int = 2
     texture_size: int = 1024
 
+    @field_validator("board")
+    @classmethod
+    def _board(cls, value: str) -> str:
+        try:
+            parse_board(value)
+        except CalibrationError as exc:  # pydantic reports a ValueError as this param's error
+            raise ValueError(str(exc)) from None
+        return value
+
 
 def board_poses(n: int, tilt_deg: float, rng: np.random.Generator, board: BoardSpec, spread: float = 0.10) -> list[np.ndarray]:
-    """Board-to-world 4x4 poses around where the actor sits, facing the cameras with varied tilt, spread
+    """Board poses T_world_board (4x4) around where the actor sits, facing the cameras with varied tilt, spread
     so that the corners reach every part of the images (principal point and distortion need that)."""
-    poses = []
+    T_world_board = []
     w, h = board.size
     for _ in range(n):
         centre = np.array([rng.uniform(-spread, spread), rng.uniform(-spread, spread), rng.uniform(-0.05, 0.15)])
         facing = np.array([np.sin(np.radians(rng.uniform(-30, 30))), np.sin(np.radians(rng.uniform(-15, 15))), 1.0])
-        R_face, _ = look_at(centre + facing, centre)  # camera-like frame looking back at the board
+        R_view, _ = look_at(centre + facing, centre)  # camera-like frame looking back at the board
         tilt = np.radians(rng.uniform(-tilt_deg, tilt_deg, 2))
         roll = np.radians(rng.uniform(-25, 25))
-        R_tilt = cv2.Rodrigues(np.array([tilt[0], tilt[1], roll]))[0]
-        R = R_face.T @ R_tilt  # board x, y, z = the viewing frame's axes: z into the board
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = centre - R @ np.array([w / 2, h / 2, 0.0])
-        poses.append(T)
-    return poses
+        R_tilt = R_from_axis_angle(np.array([tilt[0], tilt[1], roll]))
+        R = R_view.T @ R_tilt  # board x, y, z = the viewing frame's axes: z into the board
+        T_world_board.append(T_from_R_t(R, centre - R @ np.array([w / 2, h / 2, 0.0])))
+    return T_world_board
 
 
 def board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
@@ -105,68 +115,70 @@ def board_mesh(renderer: Renderer, board: BoardSpec, margin: float = 0.015):
     return mesh, corners
 
 
-def place_board(mesh, outline: np.ndarray, T: np.ndarray) -> None:
-    """Move the board quad to the board-to-world pose T; its normal faces the viewer (-z of the board)."""
-    mesh.vbo.write(np.hstack([outline @ T[:3, :3].T + T[:3, 3], np.tile(-T[:3, 2], (4, 1))]).astype("f4").tobytes())
+def place_board(mesh, outline: np.ndarray, T_world_board: np.ndarray) -> None:
+    """Move the board quad to this pose; its normal faces the viewer (-z of the board)."""
+    normal = -T_world_board[:3, 2]
+    mesh.vbo.write(np.hstack([transform_points(T_world_board, outline), np.tile(normal, (4, 1))]).astype("f4").tobytes())
 
 
-def board_captures(spec: SyntheticSpec, cameras: list[Camera], renderer: Renderer, poses: list[np.ndarray],
+def board_captures(spec: SyntheticSpec, cameras: list[Camera], renderer: Renderer, T_world_board: list[np.ndarray],
                    seed: int) -> Iterator[tuple[int, Camera, np.ndarray]]:
     """(capture index, camera, RGB image) of the board at each pose, seen by every camera through its sensor."""
     board = parse_board(spec.board)
     sheet, outline = board_mesh(renderer, board)
-    for n, T in enumerate(poses):
+    for n, T in enumerate(T_world_board):
         place_board(sheet, outline, T)
         for ci, cam in enumerate(cameras):
             ideal = renderer.render(cam, [sheet], BACKGROUND)
             yield n, cam, sensor(ideal, cam, np.random.default_rng([seed, ci, 10_000 + n]), spec.noise_sigma, spec.blur_sigma)
 
 
-def _head_world(rig: Rig, weights: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    R, t = pose_matrix(pose)
-    return rig.deformed(weights) @ R.T + t
+def head_world(face_rig: FaceRig, weights: np.ndarray, pose6: np.ndarray) -> np.ndarray:
+    """The face rig's vertices at these control weights, in the world: pose6 is the face frame's pose."""
+    return transform_points(T_from_pose6(pose6), face_rig.deformed(weights))
 
 
-def supplied_rig(folder: Path, spec: SuppliedRig) -> Rig:
-    """A studio's rig driven by the performance's controls: each control becomes a fixed blend of the
-    rig's own targets (spec.controls), so the script plays on any rig."""
-    rig = load_rig(folder, spec.neutral, spec.targets, spec.landmarks or None, spec.scale, tuple(spec.exclude))
-    missing = sorted({t for mix in spec.controls.values() for t in mix} - set(rig.targets))
+def supplied_face_rig(folder: Path, spec: SuppliedFaceRig) -> FaceRig:
+    """A studio's face rig driven by the performance's controls: each control becomes a fixed blend of the
+    face rig's own targets (spec.controls), so the script plays on any face rig."""
+    loaded = load_face_rig(folder, spec.neutral, spec.targets, spec.landmarks or None, spec.scale, tuple(spec.exclude))
+    missing = sorted({t for mix in spec.controls.values() for t in mix} - set(loaded.targets))
     if missing:
-        raise UserError(f"{folder}: the rig has no targets {', '.join(missing)} named in capture param synthetic.rig.controls")
+        raise UserError(f"{folder}: the face rig has no targets {', '.join(missing)} named in capture param "
+                        "synthetic.face_rig.controls")
     offset = np.asarray(spec.offset, float)
-    targets = {c: sum((w * rig.targets[t] for t, w in spec.controls.get(c, {}).items()), np.zeros_like(rig.vertices))
+    targets = {c: sum((w * loaded.targets[t] for t, w in spec.controls.get(c, {}).items()), np.zeros_like(loaded.vertices))
                for c in CONTROLS}
     albedo = np.zeros((4, 4, 3), np.uint8) + (np.asarray(spec.skin) * 255).astype(np.uint8)
-    uvs = rig.uvs if rig.uvs is not None else np.full((len(rig.vertices), 2), 0.5)
-    return Rig(rig.vertices + offset, rig.faces, uvs, targets, rig.landmarks, albedo, None, rig.name)
+    uvs = loaded.uvs if loaded.uvs is not None else np.full((len(loaded.vertices), 2), 0.5)
+    return FaceRig(loaded.vertices + offset, loaded.faces, uvs, targets, loaded.landmarks, albedo, None, loaded.name)
 
 
 def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: int,
                      progress: Callable[[str, int, int], None] | None = None, rig_folder: Path | None = None) -> dict[str, Any]:
     """Render the whole synthetic recording into `out` in the studio layout; returns a summary.
 
-    With `rig_folder` (and spec.rig) the actor is that rig; it is not copied into the recording,
-    since the dataset already holds it."""
+    With `rig_folder` (the face rig of the dataset's `actor_rig` source, and spec.face_rig) the actor is
+    that face rig; it is not copied into the recording, since the dataset already holds it."""
     from .recording import write_video
 
     rng = np.random.default_rng(seed)
-    if spec.rig is not None:
+    if spec.face_rig is not None:
         if rig_folder is None:
-            raise UserError("capture param synthetic.rig is set, but the dataset gives no `actor_rig` source folder")
-        rig = supplied_rig(rig_folder, spec.rig)
+            raise UserError("capture param synthetic.face_rig is set, but the dataset gives no `actor_rig` source folder")
+        face_rig = supplied_face_rig(rig_folder, spec.face_rig)
     else:
-        rig = procedural_head(texture_size=spec.texture_size, seed=seed)
-    cameras = make_rig(spec.studio, rng)
+        face_rig = procedural_head(texture_size=spec.texture_size, seed=seed)
+    cameras = make_camera_rig(spec.studio, rng)
     board = parse_board(spec.board)
     takes = build_script(spec.script, table, rng)
     renderer = Renderer(supersample=spec.supersample)
-    head = renderer.mesh(rig.faces, rig.uvs, rig.albedo, Material(), len(rig.vertices))
+    head = renderer.mesh(face_rig.faces, face_rig.uvs, face_rig.albedo, Material(), len(face_rig.vertices))
     gt = out / "ground_truth"
     gt.mkdir(parents=True)
     (gt / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in cameras]}, indent=1))
-    if spec.rig is None:
-        write_rig(rig, out / "rig")
+    if spec.face_rig is None:
+        write_face_rig(face_rig, out / "rig")
 
     total = sum(t.frames for t in takes) * len(cameras) + spec.board_captures * len(cameras)
     done = 0
@@ -181,8 +193,8 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
         frames: dict[str, list[np.ndarray]] = {c.id: [] for c in cameras}
         lm3d = np.zeros((take.frames, 68, 3))
         for f in range(take.frames):
-            world = _head_world(rig, take.weights[f], take.pose[f])
-            lm3d[f] = world[rig.landmarks]
+            world = head_world(face_rig, take.weights[f], take.pose[f])
+            lm3d[f] = world[face_rig.landmarks]
             head.update(world)
             for ci, cam in enumerate(cameras):
                 ideal = renderer.render(cam, [head], BACKGROUND)
@@ -201,19 +213,19 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
             "segments": [s.__dict__ for s in take.segments]}, indent=1))
         _write_annotations(out / "annotations", take, spec.script.fps)
 
-    poses = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
-    for n, cam, img in board_captures(spec, cameras, renderer, poses, seed):
+    T_world_board = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
+    for n, cam, img in board_captures(spec, cameras, renderer, T_world_board, seed):
         target = out / "calib" / cam.id / f"{n:03d}.png"
         target.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         tick("board")
-    (gt / "board_poses.json").write_text(json.dumps({"board": board.text, "poses": [T.tolist() for T in poses]}))
+    (gt / "board_poses.json").write_text(json.dumps({"board": board.text, "poses": [T.tolist() for T in T_world_board]}))
     session = {"actor": spec.actor, "fps": spec.script.fps, "units": "m", "cameras": [c.id for c in cameras],
                "resolution": [spec.studio.width, spec.studio.height], "board": board.text,
                "takes": [t.name for t in takes]}
     (out / "session.yaml").write_text(yaml.safe_dump(session, sort_keys=False))
     return {"cameras": len(cameras), "takes": len(takes), "frames": sum(t.frames for t in takes),
-            "camera_frames": sum(t.frames for t in takes) * len(cameras), "board_captures": len(poses)}
+            "camera_frames": sum(t.frames for t in takes) * len(cameras), "board_captures": len(T_world_board)}
 
 
 def _write_annotations(folder: Path, take: Take, fps: float) -> None:

@@ -1,7 +1,7 @@
-"""facemodel: the actor rig reduced to x0, a PCA basis B, UVs, 68 landmark ids and the texture ROI.
+"""facemodel: the actor's face rig reduced to x0, a PCA basis B, UVs, 68 landmark ids and the texture ROI.
 
-The rig comes from the dataset's `rig` source (a folder a studio brings) or, for a synthetic
-recording, from the rig the capture stage rendered (`capture:rig/**`, the only part of capture that
+The face rig comes from the dataset's `rig` source (a folder a studio brings) or, for a synthetic
+recording, from the face rig the capture stage rendered (`capture:rig/**`, the only part of capture that
 enters this stage's key). Artifact: model.npz (FaceModel), albedo.png when the rig has one, and
 reduced.npz when `reduce_faces` asks for a decimated mesh (its basis transferred from the full one).
 """
@@ -17,29 +17,31 @@ from pipeline.errors import UserError
 
 
 def run(ctx: StageContext) -> None:
-    from stages.capture.rig import load_rig
+    from stages.capture.face_rig import load_face_rig
 
     from .model import FaceModel, atlas, decimate, default_roi, pca_basis, transfer
+    from .params import FacemodelParams
     from .report import write_report
 
-    p = ctx.params
+    p = FacemodelParams.model_validate(ctx.params)
     source = ctx.sources.get("rig")
     folder = source.root if source is not None and source.root is not None else ctx.inputs["capture"].file("rig")
     if not folder.is_dir():
         raise UserError("facemodel: no rig: give the dataset a `rig` source folder, or use a synthetic capture")
-    rig = load_rig(folder, neutral=p["rig_neutral"], targets=p["rig_targets"], landmarks=p["rig_landmarks"] or None,
-                   scale=p["rig_scale"], exclude=tuple(p["rig_exclude"]))
-    ctx.log.info("rig %s: %d vertices, %d faces, %d targets", folder, len(rig.vertices), len(rig.faces), len(rig.targets))
-    x0, faces, uvs, targets, landmarks = rig.vertices, rig.faces, rig.uvs, rig.targets, rig.landmarks
+    face_rig = load_face_rig(folder, neutral=p.rig_neutral, targets=p.rig_targets,
+                             landmarks=p.rig_landmarks or None, scale=p.rig_scale, exclude=tuple(p.rig_exclude))
+    ctx.log.info("face rig %s: %d vertices, %d faces, %d targets", folder, len(face_rig.vertices), len(face_rig.faces),
+                 len(face_rig.targets))
+    x0, faces, uvs, targets, landmarks = face_rig.vertices, face_rig.faces, face_rig.uvs, face_rig.targets, face_rig.landmarks
     if uvs is None:
-        vmap, faces, uvs = atlas(x0, faces, folder / p["rig_neutral"])
+        vmap, faces, uvs = atlas(x0, faces, folder / p.rig_neutral)
         first = {int(v): i for i, v in reversed(list(enumerate(vmap)))}
         landmarks = np.array([first[int(i)] for i in landmarks])
         x0 = x0[vmap]
         targets = {k: d[vmap] for k, d in targets.items()}
         ctx.log.info("xatlas: %d vertices after seams", len(x0))
-    basis, singular = pca_basis(targets, p["components"])
-    roi = tuple(float(v) for v in p["roi"]) if p["roi"] else default_roi(uvs, landmarks)
+    basis, singular = pca_basis(targets, p.components)
+    roi = tuple(float(v) for v in p.roi) if p.roi else default_roi(uvs, landmarks)
     if len(roi) != 4 or not (0 <= roi[0] < roi[2] <= 1 and 0 <= roi[1] < roi[3] <= 1):
         raise UserError(f"facemodel param roi {list(roi)} must be [u0, v0, u1, v1] with 0 <= u0 < u1 <= 1, 0 <= v0 < v1 <= 1")
     model = FaceModel(x0, basis, singular, faces, uvs, landmarks, roi, list(targets))
@@ -49,8 +51,8 @@ def run(ctx: StageContext) -> None:
     k = basis.shape[0]
     ctx.metrics.update({"vertices": len(x0), "faces": len(faces), "targets": len(targets), "components": k,
                         "explained_variance": float(model.explained[k - 1])})
-    if 0 < p["reduce_faces"] < len(faces):
-        verts_r, faces_r = decimate(x0, faces, p["reduce_faces"])
+    if 0 < p.reduce_faces < len(faces):
+        verts_r, faces_r = decimate(x0, faces, p.reduce_faces)
         idx = transfer(x0, verts_r)
         reduced = FaceModel(x0[idx], basis[:, idx], singular, faces_r, uvs[idx],
                             transfer(x0[idx], x0[landmarks]), roi, list(targets))

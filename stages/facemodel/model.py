@@ -1,7 +1,7 @@
 """The actor's face model: neutral x0, PCA basis B of expression deformations, UVs, landmarks, ROI.
 
 x = x0 + sum_k b_k B_k, with B orthonormal over the stacked vertex coordinates (metres), computed by
-SVD of the rig's expression targets (each target one sample, the neutral the reference).
+SVD of the face rig's expression targets (each target one sample, the neutral the reference).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ class FaceModel:
                  uvs=self.uvs, landmarks=self.landmarks, roi=np.array(self.roi), target_names=np.array(self.target_names))
 
     @classmethod
-    def load(cls, path: Path) -> "FaceModel":
+    def load(cls, path: Path) -> FaceModel:
         with np.load(path) as d:
             return cls(d["x0"], d["basis"], d["singular_values"], d["faces"], d["uvs"], d["landmarks"],
                        tuple(float(v) for v in d["roi"]), [str(n) for n in d["target_names"]])

@@ -11,7 +11,7 @@ from pipeline.context import StageContext
 from .model import FaceModel
 
 
-def write_report(ctx: StageContext, model: FaceModel, rig_folder: Path) -> None:
+def write_report(ctx: StageContext, model: FaceModel, face_rig_folder: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -27,11 +27,12 @@ def write_report(ctx: StageContext, model: FaceModel, rig_folder: Path) -> None:
     ax.set_ylabel("explained deformation energy, %")
     ax.set_title(f"{k} components explain {explained[k - 1] * 100:.1f} %")
     ax.grid(alpha=0.3)
-    ctx.report.image("explained_variance.png", fig, f"Cumulative explained energy of the {len(model.target_names)} rig targets.")
+    ctx.report.image("explained_variance.png", fig,
+                     f"Cumulative explained energy of the {len(model.target_names)} face rig targets.")
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(5, 5))
-    albedo = rig_folder / "albedo.png"
+    albedo = face_rig_folder / "albedo.png"
     if albedo.exists():
         ax.imshow(plt.imread(albedo), extent=(0, 1, 0, 1))
     ax.triplot(model.uvs[:, 0], model.uvs[:, 1], model.faces, lw=0.1, color="k", alpha=0.3)

@@ -1,21 +1,20 @@
-"""One calibration from images to cameras: detect, intrinsics per camera, joint rig, cross-validation.
+"""Solve a calibration from images to cameras: detect, intrinsics per camera, joint rig, cross-validation.
 
 Used by the calibrate stage and by `facestudio calibrate-images`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 
-from pipeline.errors import UserError
-
 from .boards import BoardSpec, detect
 from .camera import Camera
+from .errors import CalibrationError
 from .intrinsics import IntrinsicResult, View, calibrate_intrinsics
 from .rig import RigResult, calibrate_rig
 
@@ -41,18 +40,19 @@ class Calibration:
 
 
 def detect_all(cameras: list[CameraImages], board: BoardSpec,
-               progress: Callable[[], None] | None = None) -> tuple[dict[str, list[View]], dict[str, tuple[int, int]], dict[str, list[str]]]:
+               progress: Callable[[], None] | None = None
+               ) -> tuple[dict[str, list[View]], dict[str, tuple[int, int]], dict[str, list[str]]]:
     views, sizes, failed = {}, {}, {}
     for cam in cameras:
         views[cam.id], failed[cam.id] = [], []
         for name, path in sorted(cam.images.items()):
             gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
             if gray is None:
-                raise UserError(f"{path}: unreadable image")
+                raise CalibrationError(f"{path}: unreadable image")
             size = (gray.shape[1], gray.shape[0])
             if cam.id in sizes and sizes[cam.id] != size:
-                raise UserError(f"{path}: {size[0]}x{size[1]}, but the other images of camera {cam.id} are "
-                                f"{sizes[cam.id][0]}x{sizes[cam.id][1]}: one camera, one image size")
+                raise CalibrationError(f"{path}: {size[0]}x{size[1]}, but the other images of camera {cam.id} are "
+                                       f"{sizes[cam.id][0]}x{sizes[cam.id][1]}: one camera, one image size")
             sizes[cam.id] = size
             det = detect(board, gray)
             views[cam.id].append(View(name, det))
@@ -106,7 +106,7 @@ def cross_validate(views: dict[str, list[View]], sizes: dict[str, tuple[int, int
         try:
             a = calibrate_intrinsics(c, sizes[c], halves[0][c], board, coefficients, 3, outlier_sigma).camera
             b = calibrate_intrinsics(c, sizes[c], halves[1][c], board, coefficients, 3, outlier_sigma).camera
-        except UserError:
+        except CalibrationError:
             continue
         out[c] = projection_difference(a, b)
     return out

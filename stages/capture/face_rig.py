@@ -1,12 +1,14 @@
-"""The actor rig: a neutral mesh with UVs and an albedo, expression targets, 68 landmark vertex ids.
+"""The actor's face rig: a neutral mesh with UVs and an albedo, expression targets, 68 landmark vertex ids.
 
 `procedural_head()` builds the synthetic actor written in this project: an ellipsoid head sculpted
 with Gaussian features (brow ridge, eye sockets, nose, cheeks, lips, chin), a mouth slit whose lower
 lip can part from the upper one, and a mouth interior (cavity, upper and lower teeth, tongue) so that
-opening the mouth changes the appearance as in a real capture. `load_rig()` reads a supplied rig
-(neutral OBJ + target OBJs + landmarks.json), such as ICT-FaceKit.
+opening the mouth changes the appearance as in a real capture. `load_face_rig()` reads a supplied face rig
+(neutral OBJ + target OBJs + landmarks.json), such as ICT-FaceKit. ("Rig" alone, in calibration/, is the
+camera rig.)
 
-Frame: metres, x to the actor's left (image right for a frontal camera), y up, z out of the face.
+The face frame (docs/conventions.md): metres, x to the actor's left (image right for a frontal camera),
+y up, z out of the face.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 
 from pipeline.errors import UserError
 
-# Controls of the procedural rig; each is one expression target (a per-vertex displacement).
+# Controls of the procedural face rig; each is one expression target (a per-vertex displacement).
 CONTROLS = (
     "jaw_open", "lip_round", "lip_press", "lip_stretch", "smile_left", "smile_right", "upper_lip_raise",
     "lower_lip_tuck", "lower_lip_down", "frown", "cheek_puff", "brow_inner_up", "brow_outer_up", "brow_down",
@@ -36,7 +38,7 @@ EYE_CENTRES = ((-0.032, 0.022), (0.032, 0.022))
 
 
 @dataclass
-class Rig:
+class FaceRig:
     """A triangle mesh with per-vertex UVs, expression targets as deltas, and 68 landmark ids."""
 
     vertices: np.ndarray  # (N, 3) float64, metres
@@ -141,7 +143,7 @@ def _head_grid(cols: int, rows_below: int, rows_above: int):
 
 
 def procedural_head(cols: int = 140, rows_below: int = 44, rows_above: int = 56, texture_size: int = 1024,
-                    seed: int = 0) -> Rig:
+                    seed: int = 0) -> FaceRig:
     pos, uv, mouth_row, base, phi = _head_grid(cols, rows_below, rows_above)
     rows = pos.shape[0]
     verts = pos.reshape(-1, 3)
@@ -166,10 +168,12 @@ def procedural_head(cols: int = 140, rows_below: int = 44, rows_above: int = 56,
     upper_lip_line[upper_ids] = True
 
     pieces = [
-        (PART_CAVITY, _part_ellipsoid((0, MOUTH_Y - 0.005, 0.048), (0.035, 0.022, 0.040), 14, 24, (0.02, 0.02, 0.23, 0.10), inward=True)),
+        (PART_CAVITY, _part_ellipsoid((0, MOUTH_Y - 0.005, 0.048), (0.035, 0.022, 0.040), 14, 24, (0.02, 0.02, 0.23, 0.10),
+                                      inward=True)),
         (PART_UPPER_TEETH, _teeth_band(MOUTH_Y + 0.008, MOUTH_Y - 0.003, 0.031, 0.057, (0.27, 0.02, 0.48, 0.10))),
         (PART_LOWER_TEETH, _teeth_band(MOUTH_Y - 0.0035, MOUTH_Y - 0.012, 0.029, 0.056, (0.27, 0.02, 0.48, 0.10))),
-        (PART_TONGUE, _part_ellipsoid((0, MOUTH_Y - 0.017, 0.050), (0.017, 0.006, 0.024), 8, 20, (0.52, 0.02, 0.73, 0.10), top_only=True)),
+        (PART_TONGUE, _part_ellipsoid((0, MOUTH_Y - 0.017, 0.050), (0.017, 0.006, 0.024), 8, 20, (0.52, 0.02, 0.73, 0.10),
+                                      top_only=True)),
     ]
     all_faces = [faces]
     for part, (p, u, f) in pieces:
@@ -188,7 +192,7 @@ def procedural_head(cols: int = 140, rows_below: int = 44, rows_above: int = 56,
     painted = np.concatenate([painted, painted[upper_ids], verts[len(painted) + len(upper_ids):]])
     landmarks = _procedural_landmarks(painted, parts, lower_lip, upper_lip_line, mouth_row, cols)
     albedo = paint_albedo(texture_size, phi, seed)
-    return Rig(vertices=verts, faces=faces, uvs=uvs, targets=targets, landmarks=landmarks, albedo=albedo,
+    return FaceRig(vertices=verts, faces=faces, uvs=uvs, targets=targets, landmarks=landmarks, albedo=albedo,
                parts=parts, name="procedural-head", meta={"mouth_row": int(mouth_row), "cols": cols})
 
 
@@ -221,7 +225,8 @@ def _procedural_targets(v: np.ndarray, parts: np.ndarray, lower_lip: np.ndarray,
     zero = np.zeros_like(v)
 
     def delta(dx=0.0, dy=0.0, dz=0.0) -> np.ndarray:
-        return np.stack([np.broadcast_to(dx, x.shape), np.broadcast_to(dy, x.shape), np.broadcast_to(dz, x.shape)], -1).astype(float)
+        return np.stack([np.broadcast_to(dx, x.shape), np.broadcast_to(dy, x.shape),
+                         np.broadcast_to(dz, x.shape)], -1).astype(float)
 
     t: dict[str, np.ndarray] = {}
     t["jaw_open"] = jaw_rotation(np.radians(13.0), jaw_w)
@@ -237,7 +242,8 @@ def _procedural_targets(v: np.ndarray, parts: np.ndarray, lower_lip: np.ndarray,
     tuck_w = lower_lip_region * (1 - _smoothstep(0.6 * MOUTH_HALF_WIDTH, 1.1 * MOUTH_HALF_WIDTH, ax))
     t["lower_lip_tuck"] = delta(0.0, 0.003 * tuck_w, -0.009 * tuck_w)
     t["lower_lip_down"] = delta(0.0, -0.0055 * tuck_w, 0.001 * tuck_w)
-    corners = (_gauss(x, y, MOUTH_HALF_WIDTH, MOUTH_Y, 0.016, 0.018) + _gauss(x, y, -MOUTH_HALF_WIDTH, MOUTH_Y, 0.016, 0.018)) * front
+    corners = (_gauss(x, y, MOUTH_HALF_WIDTH, MOUTH_Y, 0.016, 0.018)
+               + _gauss(x, y, -MOUTH_HALF_WIDTH, MOUTH_Y, 0.016, 0.018)) * front
     chin = _gauss(x, y, 0.0, -0.065, 0.02, 0.012) * front
     t["frown"] = delta(0.0, -0.007 * corners + 0.002 * chin, 0.0)
     puff = (_gauss(np.abs(x), y, 0.037, -0.030, 0.020, 0.020)) * front
@@ -354,7 +360,7 @@ def _smooth_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray
     return cv2.resize(coarse, (size, size), interpolation=cv2.INTER_CUBIC)
 
 
-# --- rig files: OBJ meshes, landmarks.json, albedo.png ---
+# --- face rig files: OBJ meshes, landmarks.json, albedo.png ---
 
 def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None) -> None:
     lines = ["# facestudio rig mesh, metres"]
@@ -367,8 +373,8 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarr
     path.write_text("\n".join(lines) + "\n")
 
 
-def write_rig(rig: Rig, folder: Path) -> None:
-    """The rig folder a studio hands over: neutral.obj, targets/<name>.obj, landmarks.json, albedo.png."""
+def write_face_rig(rig: FaceRig, folder: Path) -> None:
+    """The face rig folder a studio hands over: neutral.obj, targets/<name>.obj, landmarks.json, albedo.png."""
     import cv2
 
     (folder / "targets").mkdir(parents=True, exist_ok=True)
@@ -435,9 +441,9 @@ def read_obj(path: Path, faces_needed: bool = True) -> ObjMesh:
     return ObjMesh(v, f.astype(np.int32), uvs, topology)
 
 
-def load_rig(folder: Path, neutral: str = "neutral.obj", targets: str = "targets/*.obj",
-             landmarks: list[int] | None = None, scale: float = 1.0, exclude: tuple[str, ...] = ()) -> Rig:
-    """A supplied rig: a neutral OBJ, target OBJs (absolute positions, same topology) and 68 landmark ids.
+def load_face_rig(folder: Path, neutral: str = "neutral.obj", targets: str = "targets/*.obj",
+                  landmarks: list[int] | None = None, scale: float = 1.0, exclude: tuple[str, ...] = ()) -> FaceRig:
+    """A supplied face rig: a neutral OBJ, target OBJs (absolute positions, same topology) and 68 landmark ids.
 
     Landmark ids come from `landmarks` or from the folder's landmarks.json; `scale` converts to metres.
     """
@@ -480,5 +486,5 @@ def load_rig(folder: Path, neutral: str = "neutral.obj", targets: str = "targets
 
         albedo = cv2.cvtColor(cv2.imread(str(folder / "albedo.png")), cv2.COLOR_BGR2RGB)
     parts = np.asarray(meta["parts"]) if "parts" in meta else None
-    return Rig(vertices=v * scale, faces=base.faces, uvs=base.uvs, targets=deltas, landmarks=ids, albedo=albedo,
+    return FaceRig(vertices=v * scale, faces=base.faces, uvs=base.uvs, targets=deltas, landmarks=ids, albedo=albedo,
                parts=parts, name=meta.get("name", folder.name), meta={"units_scale": scale})

@@ -1,14 +1,16 @@
-"""Calibration figures: residual vectors over the image, corner coverage, the rig in 3-D, the
-cross-validation difference between two halves of the captures, and (synthetic recordings) the
-ray error against the ground truth over every image."""
+"""The calibrate report (the stage's and `facestudio calibrate-images`'s): residual vectors over the image,
+corner coverage, the rig in 3-D, the cross-validation difference between two halves of the captures, the
+OpenCV and mrcal intrinsics' difference, and (synthetic recordings) the ray error against the ground truth
+over every image."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from calibration.camera import Camera
+from calibration.rig import ray_error_maps
+from calibration.solve import Calibration, projection_difference
 from pipeline.context import Report
-
-from .pipeline import Calibration
 
 
 def _plt():
@@ -25,10 +27,8 @@ def _grid(n: int) -> tuple[int, int]:
     return -(-n // cols), cols
 
 
-def write_backend_difference(report: Report, opencv: list, mrcal: list) -> None:
+def write_backend_difference(report: Report, opencv: list[Camera], mrcal: list[Camera]) -> None:
     """How far OpenCV's and mrcal's intrinsics disagree over the image, per camera (pixels)."""
-    from .pipeline import projection_difference
-
     plt = _plt()
     pairs = list(zip(opencv, mrcal))[:4]
     fig, axes = plt.subplots(1, len(pairs), figsize=(3.6 * len(pairs), 2.9), squeeze=False)
@@ -43,10 +43,8 @@ def write_backend_difference(report: Report, opencv: list, mrcal: list) -> None:
     plt.close(fig)
 
 
-def write_ground_truth_rays(report: Report, cal: Calibration, cameras: list, truth: dict) -> None:
+def write_ground_truth_rays(report: Report, cal: Calibration, cameras: list[Camera], truth: dict[str, Camera]) -> None:
     """Per camera, the angle between the published (`cameras`) and the true pixel ray over the image, degrees."""
-    from .rig import ray_error_maps
-
     step = 10
     maps = ray_error_maps(cameras, truth, step)
     top = max(m.max() for m in maps.values())
@@ -110,8 +108,8 @@ def write_figures(report: Report, cal: Calibration, crossval: dict[str, np.ndarr
         ax.imshow(hist, extent=(0, w, h, 0), cmap="viridis")
         ax.set_title(f"{c}: corner coverage ({len(pts)})", fontsize=8)
 
-    _per_camera(report, cal, "residuals.png", "Reprojection residuals (observed minus projected), magnified 100 times, per camera.",
-                residuals)
+    _per_camera(report, cal, "residuals.png",
+                "Reprojection residuals (observed minus projected), magnified 100 times, per camera.", residuals)
     _per_camera(report, cal, "coverage.png",
                 "Where the board corners fell in each image: empty regions leave the distortion unconstrained.", coverage)
 
@@ -124,7 +122,7 @@ def write_figures(report: Report, cal: Calibration, crossval: dict[str, np.ndarr
             z = cam.R[2] * 0.08
             ax.plot([c[0], c[0] + z[0]], [c[1], c[1] + z[1]], [c[2], c[2] + z[2]], color="tab:blue")
             ax.text(*c, cam.id, fontsize=6)
-        for T in cal.rig.board_poses.values():
+        for T in cal.rig.T_world_board.values():
             ax.scatter(*T[:3, 3], color="tab:orange", s=6)
         ax.set_title("rig: cameras (blue, optical axes) and board poses (orange)", fontsize=8)
         report.image("rig.png", fig, "The calibrated rig in the first camera's frame, metres.")
