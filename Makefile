@@ -35,6 +35,7 @@ demo: setup
 	@echo "QA report: report/index.html"
 
 test: setup
+	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
 bench: setup

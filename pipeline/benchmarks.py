@@ -6,7 +6,8 @@ Benchmark modules (the engine's, and those dag.yaml's `benchmarks:` names) impor
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 Result = dict[str, Any]
 BENCHMARKS: dict[str, Callable[[], list[Result]]] = {}

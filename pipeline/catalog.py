@@ -72,7 +72,7 @@ class Catalog:
             self._pending_stats = []
 
     # --- runs ---
-    def transaction(self) -> "_Transaction":
+    def transaction(self) -> _Transaction:
         return _Transaction(self.db)
 
     def begin_run(self, dataset: str, dataset_path: str, command: str) -> int:
@@ -151,7 +151,8 @@ class Catalog:
         return list(self.db.execute("SELECT * FROM edges WHERE stage=? AND key=? ORDER BY input_stage", (stage, key)))
 
     def metrics_of(self, stage: str, key: str) -> dict[str, float]:
-        return {r["name"]: r["value"] for r in self.db.execute("SELECT name, value FROM metrics WHERE stage=? AND key=?", (stage, key))}
+        return {r["name"]: r["value"]
+                for r in self.db.execute("SELECT name, value FROM metrics WHERE stage=? AND key=?", (stage, key))}
 
     # --- QA decisions ---
     def record_approval(self, stage: str, key: str, decision: str, note: str) -> None:

@@ -8,9 +8,10 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from .sources import SourceSet
 from .store import MANIFEST, REPORT_DIR
@@ -99,7 +100,7 @@ class Progress:
         self.done = 0
         self.description = ""
 
-    def start(self, total: int, description: str) -> "Progress":
+    def start(self, total: int, description: str) -> Progress:
         self.total, self.done, self.description = total, 0, description
         if self._update:
             self._update(description, 0, total)

@@ -274,7 +274,8 @@ def load_dag(path: Path) -> Dag:
                 raise doc.error(loc + ("fan_out",), f"stage {name!r}: fan_out needs at least one input to list items from")
             for inp in stage.over:
                 if inp not in stage.spec.inputs:
-                    raise doc.error(loc + ("fan_out", "over"), f"stage {name!r}: fan_out.over names {inp!r}, which is not an input")
+                    raise doc.error(loc + ("fan_out", "over"),
+                                    f"stage {name!r}: fan_out.over names {inp!r}, which is not an input")
     dag = Dag(path=path, file=dag_file, stages=stages, order=[], doc=doc)
     ensure_pythonpath(dag.pythonpath)
     roots = [Path(p) for p in dag.pythonpath] + [dag.root]

@@ -13,10 +13,11 @@ import logging
 import os
 import shutil
 import time
+from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Protocol
+from typing import Any, Protocol
 
 from .context import InputArtifact, Item, Progress, StageContext
 from .dag import ensure_pythonpath

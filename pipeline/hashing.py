@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 KEY_LENGTH = 20  # hex digits of a stage or chunk key: 80 bits, ample for one store
 

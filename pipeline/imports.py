@@ -12,10 +12,10 @@ A module is a project module when it lies under one of the given roots (the fold
 from __future__ import annotations
 
 import ast
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterable, Sequence
 
 
 @dataclass(frozen=True)

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 from . import __version__
 from .dag import Stage
 from .hashing import digest_parts, file_sha256, key_of
 from .imports import import_closure, package_data_files
-
 
 ENGINE_PACKAGES = ("pipeline",)  # versioned by pipeline.__version__, not by its files' digests
 

@@ -68,7 +68,7 @@ class StoreLock:
             self.path.unlink(missing_ok=True)
             self.held = False
 
-    def __enter__(self) -> "StoreLock":
+    def __enter__(self) -> StoreLock:
         self.acquire()
         return self
 

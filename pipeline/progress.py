@@ -25,7 +25,7 @@ class RichObserver(Observer):
         self.stage_task: TaskID | None = None
         self.work_task: TaskID | None = None
 
-    def __enter__(self) -> "RichObserver":
+    def __enter__(self) -> RichObserver:
         self.bars.start()
         return self
 

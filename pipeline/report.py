@@ -56,14 +56,16 @@ def dag_svg(engine: Engine, states: dict[str, RunState]) -> str:
         x2, y2 = pos[name]
         for inp in dag.stages[name].spec.inputs:
             x1, y1 = pos[inp]
-            parts.append(f'<line x1="{x1 + w}" y1="{y1 + h / 2}" x2="{x2}" y2="{y2 + h / 2}" stroke="#56606b" marker-end="url(#arrow)"/>')
+            parts.append(f'<line x1="{x1 + w}" y1="{y1 + h / 2}" x2="{x2}" y2="{y2 + h / 2}" '
+                         'stroke="#56606b" marker-end="url(#arrow)"/>')
     for name in dag.order:
         x, y = pos[name]
         state = states.get(name, RunState.MISSING)
         label = html.escape(LABELS.get(state, state))
         parts.append(f'<a href="stages/{name}.html"><g class="node s-{state}"><title>{html.escape(name)}: {label}</title>'
                      f'<rect x="{x}" y="{y}" width="{w}" height="{h}" rx="6" fill="{STATE_COLOURS[state]}"/>'
-                     f'<text x="{x + w / 2}" y="{y + 17}" text-anchor="middle" fill="#fff" font-weight="600">{html.escape(name)}</text>'
+                     f'<text x="{x + w / 2}" y="{y + 17}" text-anchor="middle" fill="#fff" font-weight="600">'
+                     f'{html.escape(name)}</text>'
                      f'<text x="{x + w / 2}" y="{y + 32}" text-anchor="middle" fill="#fff" font-size="11">{label}</text></g></a>')
     parts.append("</svg>")
     return "".join(parts)

@@ -74,7 +74,7 @@ class Engine:
     def close(self) -> None:
         self.catalog.close()
 
-    def __enter__(self) -> "Engine":
+    def __enter__(self) -> Engine:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -65,7 +65,8 @@ def _resolve_params(doc: YamlDocument, spec: DatasetSpec, dag: Dag) -> dict[str,
             if key not in declared:
                 raise doc.error(loc, f"stage {stage_name!r} has no param {key!r} (params: {', '.join(declared) or 'none'})")
             if not _type_ok(declared[key], value):
-                raise doc.error(loc, f"param {stage_name}.{key} must be {type(declared[key]).__name__}, got {type(value).__name__} {value!r}")
+                raise doc.error(loc, f"param {stage_name}.{key} must be {type(declared[key]).__name__}, "
+                                     f"got {type(value).__name__} {value!r}")
             params[stage_name][key] = float(value) if isinstance(declared[key], float) else value
     return params
 
@@ -76,7 +77,8 @@ def _typed_params(doc: YamlDocument, dag: Dag, stage: Stage, overrides: dict[str
     fields = stage.params_model.model_fields if stage.params_model else {}
     for key in overrides:
         if key not in fields:
-            raise doc.error(("params", stage.name, key), f"stage {stage.name!r} has no param {key!r} (params: {', '.join(fields)})")
+            raise doc.error(("params", stage.name, key),
+                            f"stage {stage.name!r} has no param {key!r} (params: {', '.join(fields)})")
     docs = [(doc, ("params", stage.name), set(overrides))]
     if dag.doc is not None:
         docs.append((dag.doc, ("stages", stage.name, "params"), set(stage.spec.params)))

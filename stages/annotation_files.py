@@ -120,7 +120,7 @@ def read_eaf(path: Path) -> AnnotationFile:
     times = _interpolated_slots(eaf.timeslots)
     spans: dict[str, tuple[float, float]] = {}
     tiers = []
-    for name, (aligned, refs, attrib, _) in eaf.tiers.items():
+    for aligned, _, _, _ in eaf.tiers.values():
         for aid, (ts1, ts2, _value, _svg) in aligned.items():
             spans[aid] = (times[ts1], times[ts2])
     # Reference annotations take their parent's span; symbolic subdivisions split it in order.
@@ -142,7 +142,7 @@ def read_eaf(path: Path) -> AnnotationFile:
         spans[aid] = (start, end)
         return spans[aid]
 
-    for name, (aligned, refs, attrib, _) in eaf.tiers.items():
+    for name, (aligned, refs, _, _) in eaf.tiers.items():
         segs = [Segment(*spans[aid], value) for aid, (_, _, value, _) in aligned.items()]
         segs += [Segment(*span(aid), value) for aid, (_, value, _, _) in refs.items()]
         tiers.append(Tier(name, "interval", sorted(segs, key=lambda s: (s.start, s.end))))

@@ -6,6 +6,7 @@ import json
 import os
 import re
 import shutil
+import sqlite3
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -136,9 +137,37 @@ class TinyRun:
         return self.store / stage / self.summary["stages"][stage]["key"]
 
 
+def _store_snapshot(root: Path) -> dict[str, object]:
+    """Every file of a store with its size and mtime, and the catalog's runs. The catalog file itself
+    is left out: a command that only reads (status, report, export-recording) still updates its stat cache."""
+    files = {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")
+             if p.is_file() and not p.name.startswith(("catalog.sqlite", "lock"))}
+    with sqlite3.connect(root / "catalog.sqlite") as db:
+        files["catalog runs"] = db.execute("SELECT count(*) FROM runs").fetchone()[0]
+    return files
+
+
 @pytest.fixture(scope="session")
 def tiny(tmp_path_factory) -> TinyRun:
-    """The tiny synthetic preset run once through facemodel; tests share its store (read-only)."""
+    """The tiny synthetic preset, every stage, run once; tests share its store and only read it.
+
+    A test that runs a command on a store (a changed spec, a report, an export) takes `tiny_copy`.
+    At the end of the session the shared store must be as the run left it, file for file.
+    """
     store = tmp_path_factory.mktemp("tiny") / "store"
-    proc = facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(store), "--until", "facemodel", "--json")
-    return TinyRun(store, json.loads(proc.stdout))
+    proc = facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(store), "--json")
+    run = TinyRun(store, json.loads(proc.stdout))
+    assert run.summary["ok"], proc.stdout
+    before = _store_snapshot(store)
+    yield run
+    after = _store_snapshot(store)
+    changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
+    assert not changed, f"a test wrote into the shared tiny store (use tiny_copy): {changed[:10]}"
+
+
+@pytest.fixture
+def tiny_copy(tiny: TinyRun, tmp_path: Path) -> TinyRun:
+    """A private copy of the tiny store, for a test that runs commands on it."""
+    store = tmp_path / "tiny-store"
+    shutil.copytree(tiny.store, store, symlinks=True)
+    return TinyRun(store, tiny.summary)

@@ -7,7 +7,6 @@ import shutil
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO, facestudio
 
 DATA = REPO / "tests" / "data" / "annotations"
@@ -64,7 +63,8 @@ def _write(fmt: str, folder: Path, segments: list[tuple[float, float, str]], dur
                         for i, (a, b, t) in enumerate(segments, 1))
         path.write_text('File type = "ooTextFile"\nObject class = "TextGrid"\n\nxmin = 0\n'
                         f"xmax = {duration}\ntiers? <exists>\nsize = 1\nitem []:\n    item [1]:\n"
-                        f'        class = "IntervalTier"\n        name = "phonemes"\n        xmin = 0\n        xmax = {duration}\n'
+                        '        class = "IntervalTier"\n        name = "phonemes"\n'
+                        f"        xmin = 0\n        xmax = {duration}\n"
                         f"        intervals: size = {len(segments)}\n{items}")
     elif fmt == "csv":
         path = folder / "phonemes.csv"
@@ -138,9 +138,7 @@ def test_synthetic_annotations_round_trip_to_ground_truth(tiny, tmp_path):
     from stages.ground_truth import ground_truth
     from stages.labels import load_label_table
 
-    summary = json.loads(facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--until",
-                                    "annotations", "--json").stdout)
-    art = tiny.store / "annotations" / summary["stages"]["annotations"]["key"]
+    art = tiny.artifact("annotations")
     imported = json.loads((art / "sequences.json").read_text())["takes"]
     capture = tiny.artifact("capture")
     gt = ground_truth(capture)

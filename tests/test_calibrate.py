@@ -9,7 +9,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from conftest import facestudio, shared_dataset
 
 
@@ -54,7 +53,7 @@ def test_mrcal_tool_and_module_agree_on_the_left_camera(monkeypatch):
     from calibration import mrcal_backend
     from calibration.boards import parse_board
     from calibration.mrcal_backend import calibrate_mrcal, seed_from
-    from calibration.pipeline import CameraImages, calibrate, detect_all
+    from calibration.solve import CameraImages, calibrate, detect_all
 
     board = parse_board("chessboard:9x6:1m")
     images = [CameraImages("left", {p.name: p for p in sorted(shared_dataset("opencv-stereo-chessboard").glob("left*.jpg"))})]
@@ -72,7 +71,7 @@ def test_mrcal_tool_and_module_agree_on_the_left_camera(monkeypatch):
 
 
 def test_exports_round_trip(stereo):
-    from calibration.exports import (read_cameramodel, read_cameras_json, read_colmap, read_opencv_yaml)
+    from calibration.exports import read_cameramodel, read_cameras_json, read_colmap, read_opencv_yaml
 
     out, _ = stereo
     base = read_cameras_json(out / "cameras.json")
@@ -94,7 +93,8 @@ def test_exports_round_trip(stereo):
 def test_camera_jacobian_matches_finite_differences():
     from calibration.camera import Camera
 
-    cam = Camera("c", 640, 480, np.array([[800.0, 0, 320], [0, 805, 240], [0, 0, 1]]), np.array([-0.2, 0.05, 0.001, -0.002, 0.01]),
+    cam = Camera("c", 640, 480, np.array([[800.0, 0, 320], [0, 805, 240], [0, 0, 1]]),
+                 np.array([-0.2, 0.05, 0.001, -0.002, 0.01]),
                  cv2.Rodrigues(np.array([0.1, -0.2, 0.05]))[0], np.array([0.05, -0.02, 0.3]))
     pts = np.array([[0.1, 0.05, 1.2], [-0.2, 0.1, 1.0]])
     px, J = cam.project(pts, jacobian=True)
@@ -110,9 +110,9 @@ def test_camera_jacobian_matches_finite_differences():
 
 
 def test_synthetic_rig_against_ground_truth(tiny):
-    summary = json.loads(facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--until",
-                                    "calibrate", "--json").stdout)
-    art = tiny.store / "calibrate" / summary["stages"]["calibrate"]["key"]
+    from stages.capture.session import Session
+
+    art = tiny.artifact("calibrate")
     m = json.loads((art / "manifest.json").read_text())["metrics"]
     print("tiny rig:", {k: round(v, 4) for k, v in m.items()})
     assert m["cameras"] == 6 and m["rms_px"] < 0.2
@@ -123,16 +123,19 @@ def test_synthetic_rig_against_ground_truth(tiny):
     assert m["mrcal_rms_px"] < 0.1 and m["mrcal_focal_err_pct"] < 0.2 and m["mrcal_rot_err_deg"] < 0.4
     assert m["mrcal_trans_err_mm"] < 0.8 and m["mrcal_ray_err_deg"] < 0.06
     cameras = json.loads((art / "cameras.json").read_text())["cameras"]
-    assert {c["id"] for c in cameras} == set(json.loads((tiny.artifact("capture") / "session.json").read_text())["cameras"])
+    assert {c["id"] for c in cameras} == set(Session.load(tiny.artifact("capture")).cameras)
+    assert {c["model"] for c in cameras} == {"opencv4"}  # the preset solves k1 k2 p1 p2
+    assert sorted(p.name for p in (art / "mrcal").iterdir()) == sorted(f"{c['id']}.cameramodel" for c in cameras)
     blocks = json.loads((art / "report" / "report.json").read_text())["blocks"]
-    assert {b["file"] for b in blocks if b["kind"] == "image"} == {"residuals.png", "coverage.png", "rig.png", "crossvalidation.png",
-                                                                   "opencv_vs_mrcal.png", "ray_errors.png"}
+    assert {b["file"] for b in blocks if b["kind"] == "image"} == {"residuals.png", "coverage.png", "rig.png",
+                                                                   "crossvalidation.png", "opencv_vs_mrcal.png",
+                                                                   "ray_errors.png"}
 
 
 def test_demo_rig_meets_the_ground_truth_targets():
     """The demo's 12 cameras and 120 board captures (rendered and detected here, without the performance)."""
-    from calibration.pipeline import calibrate
     from calibration.rig import ground_truth_errors
+    from calibration.solve import calibrate
     from stages.calibrate.synthetic_rig import rig_captures
 
     rig = rig_captures(Path(__file__).resolve().parents[1] / "datasets" / "demo.yaml")
@@ -172,8 +175,8 @@ def test_unknown_board_spec(tmp_path):
 
 def test_fronto_parallel_views_are_degenerate():
     from calibration.boards import Detection, parse_board
+    from calibration.errors import CalibrationError
     from calibration.intrinsics import View, calibrate_intrinsics
-    from pipeline.errors import UserError
 
     board = parse_board("chessboard:9x6:25mm")
     obj = board.object_points()
@@ -181,16 +184,16 @@ def test_fronto_parallel_views_are_degenerate():
     for k in range(6):  # the board seen straight on, only shifted and scaled
         px = obj[:, :2] * (2000 + 100 * k) + np.array([100 + 20 * k, 80 + 10 * k])
         views.append(View(f"{k}", Detection(np.arange(len(obj)), px)))
-    with pytest.raises(UserError, match="every board view is fronto-parallel"):
+    with pytest.raises(CalibrationError, match="every board view is fronto-parallel"):
         calibrate_intrinsics("cam", (640, 480), views, board)
 
 
 def test_disconnected_rig():
+    from calibration.errors import CalibrationError
     from calibration.rig import spanning_tree
-    from pipeline.errors import UserError
 
     assert spanning_tree(["a", "b", "c"], {("a", "b"): 5, ("a", "c"): 1, ("b", "c"): 3}) == [("a", "b"), ("b", "c")]
-    with pytest.raises(UserError, match="camera c never shares a board capture with a, b"):
+    with pytest.raises(CalibrationError, match="camera c never shares a board capture with a, b"):
         spanning_tree(["a", "b", "c"], {("a", "b"): 5, ("a", "c"): 0, ("b", "c"): 0})
 
 
@@ -213,18 +216,59 @@ def test_a_view_with_its_corners_on_one_line_is_left_out():
     result = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=4)
     assert result.views == [f"{k}" for k in range(1, 8)]
     assert result.camera.K[0, 0] == pytest.approx(800, rel=0.01) and result.rms < 0.1
+    assert result.camera.model == "opencv4"  # the model that was solved: k1 k2 p1 p2
+    three = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=3).camera
+    assert three.model == "opencv4" and three.dist[1] == 0  # k1 p1 p2 is the 4-coefficient model with k2 = 0
 
 
 def test_a_cameramodel_of_mrcals_own_lens_models_is_refused_by_name(tmp_path):
+    from calibration.errors import CalibrationError
     from calibration.exports import read_cameramodel
-    from pipeline.errors import UserError
 
     model = tmp_path / "cam.cameramodel"
     model.write_text("{'lensmodel': 'LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=16_Ny=12_fov_x_deg=100',\n"
                      f" 'intrinsics': [{', '.join(['1.0'] * (4 + 2 * 16 * 12))}], 'imagersize': [640, 480]}}\n")
-    with pytest.raises(UserError, match="lens model 'LENSMODEL_SPLINED_STEREOGRAPHIC.*mrcal-convert-lensmodel"):
+    with pytest.raises(CalibrationError, match="lens model 'LENSMODEL_SPLINED_STEREOGRAPHIC.*mrcal-convert-lensmodel"):
         read_cameramodel(model)
     model.write_text("{'lensmodel': 'LENSMODEL_OPENCV4', 'intrinsics': [500, 500, 320, 240, 0.1, 0, 0, 0],"
                      " 'imagersize': [640, 480]}\n")
     cam = read_cameramodel(model, "c")
     assert cam.K[0, 0] == 500 and cam.dist.tolist() == [0.1, 0, 0, 0] and (cam.width, cam.height) == (640, 480)
+
+
+def _camera(coefficients: int):
+    from calibration.camera import Camera
+    from calibration.poses import R_from_axis_angle
+
+    dist = np.array([-0.21, 0.08, 0.0012, -0.0007, 0.015, 0.3, -0.05, 0.02, 0.001, -0.002, 0.0005, 0.0003, 0.004,
+                     -0.003])[:coefficients]
+    return Camera("c", 640, 480, np.array([[800.0, 0, 319.2], [0, 801.5, 241.7], [0, 0, 1]]), dist,
+                  R_from_axis_angle(np.array([0.1, -0.2, 0.05])), np.array([0.05, -0.02, 0.3]))
+
+
+@pytest.mark.parametrize("coefficients, lensmodel", [(4, "LENSMODEL_OPENCV4"), (5, "LENSMODEL_OPENCV5"),
+                                                     (8, "LENSMODEL_OPENCV8"), (12, "LENSMODEL_OPENCV12")])
+def test_cameramodel_keeps_the_solved_lens_model(tmp_path, coefficients, lensmodel):
+    from calibration.exports import read_cameramodel, write_cameramodel
+
+    camera = _camera(coefficients)
+    write_cameramodel(tmp_path / "c.cameramodel", camera)
+    assert f"'lensmodel':  '{lensmodel}'" in (tmp_path / "c.cameramodel").read_text()
+    back = read_cameramodel(tmp_path / "c.cameramodel")
+    assert back.model == camera.model == f"opencv{coefficients}"
+    np.testing.assert_allclose(back.dist, camera.dist, rtol=1e-14)
+    np.testing.assert_allclose(back.K, camera.K, rtol=1e-14)
+    np.testing.assert_allclose(back.T_cam_world, camera.T_cam_world, atol=1e-14)
+
+
+def test_a_tilted_sensor_has_no_cameramodel(tmp_path):
+    """mrcal has no OpenCV 14 (tilted sensor): with a zero tilt it is the 12 exactly, otherwise refused by name."""
+    from calibration.errors import CalibrationError
+    from calibration.exports import read_cameramodel, write_cameramodel
+
+    level = _camera(14)
+    level.dist[12:] = 0
+    write_cameramodel(tmp_path / "level.cameramodel", level)
+    np.testing.assert_array_equal(read_cameramodel(tmp_path / "level.cameramodel").dist, level.dist[:12])
+    with pytest.raises(CalibrationError, match="tilted.cameramodel: mrcal has no lens model for camera c's opencv14"):
+        write_cameramodel(tmp_path / "tilted.cameramodel", _camera(14))

@@ -10,8 +10,9 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-
 from conftest import REPO, facestudio, ict_landmarks, shared_dataset
+
+from stages.capture.session import Session
 
 
 def _frames(artifact: Path, take: str, cam: str) -> list[Path]:
@@ -24,10 +25,11 @@ def test_tiny_preset_size_and_metrics(tiny):
     assert 0 < m["frames"] < 100
     assert m["board_captures"] == 24
     assert m["board_gt_rms_px"] < 0.3  # OpenCV's ChArUco corners against the projected ground truth
-    session = json.loads((tiny.artifact("capture") / "session.json").read_text())
-    assert sum(session["takes"].values()) == m["frames"]
-    for take, n in session["takes"].items():
-        for cam in session["cameras"]:
+    session = Session.load(tiny.artifact("capture"))
+    assert session.frames == m["frames"]
+    assert session.to_json() == json.loads((tiny.artifact("capture") / "session.json").read_text())
+    for take, n in session.takes.items():
+        for cam in session.cameras:
             assert len(_frames(tiny.artifact("capture"), take, cam)) == n
 
 
@@ -48,12 +50,12 @@ def test_ground_truth_landmarks_fall_on_the_rendered_features(tiny):
 
     art = tiny.artifact("capture")
     gt = ground_truth(art)
-    session = json.loads((art / "session.json").read_text())
+    session = Session.load(art)
     checked = 0
-    for take, n in session["takes"].items():
+    for take, n in session.takes.items():
         lm = gt.take(take)["landmarks2d"]
         for f in (0, n // 2, n - 1):
-            for ci, cam in enumerate(session["cameras"]):
+            for ci, cam in enumerate(session.cameras):
                 img = cv2.imread(str(art / "frames" / take / cam / f"{f:06d}.png")).astype(float)[..., ::-1]
                 pts = lm[f, ci]
                 upper = _sample(img, (pts[51] + pts[62]) / 2)
@@ -67,7 +69,7 @@ def test_ground_truth_landmarks_fall_on_the_rendered_features(tiny):
                 assert cheek[0] / cheek[1] < 1.5, (take, f, cam, cheek)  # skin
                 assert iris.mean() < 0.75 * sclera.mean(), (take, f, cam, iris, sclera)  # iris and pupil
                 checked += 1
-    assert checked == 6 * 3 * len(session["takes"])
+    assert checked == 6 * 3 * len(session.takes)
 
 
 def test_capture_report_shows_the_recording(tiny):
@@ -76,13 +78,13 @@ def test_capture_report_shows_the_recording(tiny):
     images = {b["file"] for b in blocks if b["kind"] == "image"}
     assert images == {"contact_sheet.jpg", "mouth_labels.png", "board_captures.jpg"}
     sheet = cv2.imread(str(art / "report" / "contact_sheet.jpg"))
-    session = json.loads((art / "session.json").read_text())
-    frames_shown = 2 * len(session["takes"])
+    session = Session.load(art)
+    frames_shown = 2 * len(session.takes)
     assert sheet.shape[:2] == (6 * 120, frames_shown * 160)  # a row of 160 x 120 thumbnails per camera
     from stages.ground_truth import ground_truth
 
     labels = set()
-    for take in session["takes"]:
+    for take in session.takes:
         info = ground_truth(art).labels(take)
         labels |= {info["labels"][i] for i in info["frame_labels"] if i >= 0}
     strip = cv2.imread(str(art / "report" / "mouth_labels.png"))
@@ -104,7 +106,7 @@ def test_export_recording_ingests_as_a_real_recording(tiny, tmp_path):
     files = lambda art: {k: v for k, v in json.loads((art / "manifest.json").read_text())["files"].items()  # noqa: E731
                          if k.startswith(("frames/", "calib/"))}
     assert files(ingested) == files(synthetic)
-    assert json.loads((ingested / "session.json").read_text()) == json.loads((synthetic / "session.json").read_text())
+    assert Session.load(ingested) == Session.load(synthetic)
 
 
 @pytest.fixture(scope="module")
@@ -136,10 +138,12 @@ BAD = {
     "extra camera": (lambda r: shutil.copy(r / "takes/speech01/eye_p000_l.mp4", r / "takes/speech01/spare.mp4"),
                      "spare.mp4: camera 'spare' is not in session.yaml"),
     "fps mismatch": (lambda r: _edit_session(r, fps=30), "25 fps, but session.yaml says 30"),
-    "resolution mismatch": (lambda r: _edit_session(r, resolution=[640, 480]), "resolution 320x240, but session.yaml says 640x480"),
+    "resolution mismatch": (lambda r: _edit_session(r, resolution=[640, 480]),
+                            "resolution 320x240, but session.yaml says 640x480"),
     "truncated video": (lambda r: (r / "takes/speech01/eye_p000_l.mp4").write_bytes(
         (r / "takes/speech01/eye_p000_l.mp4").read_bytes()[:3000]), "eye_p000_l.mp4"),
-    "duplicate take id": (lambda r: _edit_session(r, takes=["speech01", "expressions01", "Speech01"]), "duplicate take id 'Speech01'"),
+    "duplicate take id": (lambda r: _edit_session(r, takes=["speech01", "expressions01", "Speech01"]),
+                          "duplicate take id 'Speech01'"),
     "board spec missing": (lambda r: _edit_session(r, board=None), "no board spec"),
     "unknown board": (lambda r: _edit_session(r, board="charuco:5x7:40mm"), "board spec 'charuco:5x7:40mm'"),
     "unequal frame counts": (_shorter_video, "must have equal frame counts"),
@@ -177,15 +181,15 @@ def test_dlib_sees_a_face(tiny):
 
     art = tiny.artifact("capture")
     gt = ground_truth(art)
-    session = json.loads((art / "session.json").read_text())
+    session = Session.load(art)
     detector = dlib.get_frontal_face_detector()
     predictor = dlib.shape_predictor(face_recognition_models.pose_predictor_model_location())
     rates, nmes = {}, []
-    for ci, cam_id in enumerate(session["cameras"]):
+    for ci, cam_id in enumerate(session.cameras):
         if _angle_to_frontal(gt.cameras[cam_id]) > 30:
             continue
         found = total = 0
-        for take, n in session["takes"].items():
+        for take, n in session.takes.items():
             lm = gt.take(take)["landmarks2d"][:, ci]
             for f in range(0, n, 2):
                 rgb = cv2.cvtColor(cv2.imread(str(art / "frames" / take / cam_id / f"{f:06d}.png")), cv2.COLOR_BGR2RGB)
@@ -205,7 +209,7 @@ def test_dlib_sees_a_face(tiny):
     assert float(np.mean(nmes)) <= 0.10
 
 
-def test_synthetic_studio_renders_a_supplied_rig(tmp_path):
+def test_synthetic_studio_renders_a_supplied_face_rig(tmp_path):
     """The same generator plays the performance on ICT-FaceKit (ARKit-style targets)."""
     ict = shared_dataset("ict-facekit") / "FaceXModel"
     spec = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
@@ -215,7 +219,7 @@ def test_synthetic_studio_renders_a_supplied_rig(tmp_path):
     synthetic["studio"]["rings"] = [{"elevation_deg": 0, "azimuths_deg": [0]}]
     synthetic["script"].update(words_per_take=1, expression_takes=[["openmouth"]])
     synthetic["board_captures"] = 2
-    synthetic["rig"] = {"neutral": "generic_neutral_mesh.obj", "targets": "*.obj", "scale": 0.01,
+    synthetic["face_rig"] = {"neutral": "generic_neutral_mesh.obj", "targets": "*.obj", "scale": 0.01,
                         "landmarks": ict_landmarks(ict.parent),
                         "offset": [0.0, 0.015, -0.02]}
     path = tmp_path / "ict.yaml"
@@ -242,4 +246,4 @@ def test_synthetic_studio_renders_a_supplied_rig(tmp_path):
     background = rest[2, 2]
     for p in lm_rest[[8, 30, 36, 45]]:
         assert np.abs(rest[int(p[1]), int(p[0])] - background).sum() > 30  # landmarks fall on the face
-    assert not (art / "rig").exists()  # the studio's own rig stays where the dataset keeps it
+    assert not (art / "rig").exists()  # the studio's own face rig stays where the dataset keeps it

@@ -8,8 +8,8 @@ import textwrap
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO, ran
+
 from pipeline.dag import load_dag
 from pipeline.imports import find_module, import_closure
 from pipeline.keys import code_version

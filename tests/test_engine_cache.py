@@ -93,7 +93,8 @@ def test_adding_items_computes_only_new_chunks(toy):
     again = toy.run()
     assert again["stages"]["square"]["chunks_computed"] == 2
     assert again["stages"]["square"]["chunks_reused"] == 6
-    assert sorted(e for e in toy.executions() if e.startswith("square.chunk")) == ["square.chunk takes/c/1 takes/c/2", "square.chunk takes/c/3"]
+    assert sorted(e for e in toy.executions() if e.startswith("square.chunk")) == ["square.chunk takes/c/1 takes/c/2",
+                                                                                  "square.chunk takes/c/3"]
 
 
 def test_until_and_force(toy):

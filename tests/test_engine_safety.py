@@ -10,7 +10,6 @@ import sys
 import time
 
 import pytest
-
 from conftest import TOY_DAG, ToyProject, digests
 
 
@@ -168,7 +167,8 @@ def test_bad_dag_gives_one_clear_error_with_line(toy, mutate, expected):
 
 
 @pytest.mark.parametrize("spec_text, expected", [
-    ("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  square: {power: two}\n", "toy.yaml:5: param square.power must be int"),
+    ("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  square: {power: two}\n",
+     "toy.yaml:5: param square.power must be int"),
     ("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  square: {powr: 2}\n", "has no param 'powr'"),
     ("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  nostage: {a: 1}\n", "params for unknown stage 'nostage'"),
     ("name: toy\ndag: dag.yaml\nsources: {data: nowhere}\n", "toy.yaml:3: source 'data':"),

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from conftest import REPO, facestudio, ict_landmarks, shared_dataset
 
 
@@ -41,15 +40,16 @@ def test_procedural_rig_model(tiny):
     assert set(manifest["inputs"]) == {"capture"}
 
 
-def test_ict_facekit_rig_through_the_stage(tiny, tmp_path):
+def test_ict_facekit_rig_through_the_stage(tiny_copy, tmp_path):
     ict = shared_dataset("ict-facekit")
     spec = _tiny_spec_with(tmp_path, {"rig": str(ict / "FaceXModel")}, {
         "rig_neutral": "generic_neutral_mesh.obj", "rig_targets": "*.obj", "rig_scale": 0.01,
         "rig_landmarks": ict_landmarks(ict)})
-    summary = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(tiny.store), "--until", "facemodel",
-                                    "--json").stdout)
+    summary = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(tiny_copy.store), "--until",
+                                    "facemodel", "--json").stdout)
     assert summary["stages"]["capture"]["state"] == "cached"  # the rig source is not capture's business
-    metrics = json.loads((tiny.store / "facemodel" / summary["stages"]["facemodel"]["key"] / "manifest.json").read_text())["metrics"]
+    metrics = json.loads((tiny_copy.store / "facemodel" / summary["stages"]["facemodel"]["key"]
+                          / "manifest.json").read_text())["metrics"]
     print("ICT-FaceKit: 15 components explain", metrics["explained_variance"])
     assert metrics["targets"] == 57 and metrics["vertices"] == 26719
     assert metrics["explained_variance"] >= 0.90
@@ -65,8 +65,8 @@ def test_decimated_mesh_carries_the_basis(tiny):
     np.testing.assert_allclose(model.x0[idx], verts, atol=1e-9)  # no optimal placement: a vertex subset
 
 
-def _write_rig(folder: Path, n_targets: int = 2) -> None:
-    from stages.capture.rig import write_obj
+def _write_face_rig(folder: Path, n_targets: int = 2) -> None:
+    from stages.capture.face_rig import write_obj
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0.5, 0.5, 0.3]], float) * 0.1
     f = np.array([[0, 1, 4], [1, 3, 4], [3, 2, 4], [2, 0, 4]])
@@ -81,11 +81,11 @@ def _write_rig(folder: Path, n_targets: int = 2) -> None:
 
 
 def test_rig_without_uvs_is_unwrapped_by_xatlas(tmp_path):
-    from stages.capture.rig import load_rig
+    from stages.capture.face_rig import load_face_rig
     from stages.facemodel.model import atlas
 
-    _write_rig(tmp_path / "rig")
-    rig = load_rig(tmp_path / "rig")
+    _write_face_rig(tmp_path / "rig")
+    rig = load_face_rig(tmp_path / "rig")
     assert rig.uvs is None
     vmap, faces, uvs = atlas(rig.vertices, rig.faces, tmp_path / "rig" / "neutral.obj")
     assert len(faces) == 4 and (uvs >= 0).all() and (uvs <= 1).all()
@@ -127,11 +127,11 @@ def _landmark_out_of_range(rig: Path) -> None:
     (_nan_vertex, "t1.obj: NaN or infinite vertex coordinates"),
     (_landmark_out_of_range, "landmark id 7 is out of range (the mesh has 5 vertices)"),
 ])
-def test_bad_rig_gives_one_clear_error(tiny, tmp_path, mutate, expected):
+def test_bad_rig_gives_one_clear_error(tiny_copy, tmp_path, mutate, expected):
     rig = tmp_path / "rig"
-    _write_rig(rig)
+    _write_face_rig(rig)
     mutate(rig)
     spec = _tiny_spec_with(tmp_path, {"rig": str(rig)}, {})
-    proc = facestudio("run", "--dataset", str(spec), "--store", str(tiny.store), "--until", "facemodel", check=False)
+    proc = facestudio("run", "--dataset", str(spec), "--store", str(tiny_copy.store), "--until", "facemodel", check=False)
     assert proc.returncode == 2, proc.stderr
     assert expected in proc.stderr and "Traceback" not in proc.stderr

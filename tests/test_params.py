@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 import yaml
-
 from conftest import REPO, facestudio
+
 from pipeline.errors import SpecError
 from pipeline.spec import load_dataset
 

@@ -8,7 +8,6 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
-
 from conftest import REPO
 
 
@@ -149,7 +148,6 @@ def test_site_in_a_real_browser(toy):
 def test_site_for_the_tiny_end_to_end_run(tiny, tmp_path):
     from conftest import facestudio
 
-    facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store))
     out = tmp_path / "site"
     facestudio("report", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(out))
     pages = sorted(out.rglob("*.html"))

@@ -32,6 +32,7 @@ def _annotation_files(ctx: StageContext) -> dict[str, list[Path]]:
 
 def run(ctx: StageContext) -> None:
     from stages.annotation_files import read_annotations
+    from stages.capture.session import Session
     from stages.labels import load_label_table
 
     from .importer import TierSettings, build_sequences, check_file, diff_sequences, sequence_json
@@ -40,8 +41,8 @@ def run(ctx: StageContext) -> None:
 
     p = AnnotationsParams.model_validate(ctx.params)
     table = load_label_table(ctx.sources["label_table"].path("visemes.yaml"))
-    session = json.loads(ctx.inputs["capture"].file("session.json").read_text())
-    fps, takes = float(session["fps"]), session["takes"]
+    session = Session.load(ctx.inputs["capture"].path)
+    fps, takes = session.fps, session.takes
     settings = TierSettings(p.viseme_tier, p.expression_tier, p.word_tier, p.alphabet)
     files = _annotation_files(ctx)
     unknown = sorted(set(files) - set(takes))

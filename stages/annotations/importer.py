@@ -65,7 +65,8 @@ def check_file(af: AnnotationFile, table: LabelTable, label_tiers: list[str], al
                 problems.append(Problem(name, tier.name, s.start, "empty label"))
             if s.start < -1e-9 or (duration is not None and s.end > duration + 1e-6):
                 limit = f"0 .. {duration:.3f} s" if duration is not None else "times >= 0"
-                problems.append(Problem(name, tier.name, s.start, f"segment {s.start:.3f}-{s.end:.3f} s lies outside the take ({limit})"))
+                problems.append(Problem(name, tier.name, s.start,
+                                        f"segment {s.start:.3f}-{s.end:.3f} s lies outside the take ({limit})"))
             if tier.name.lower() in wanted and s.label.strip() and table.map_label(s.label, alphabet) is None:
                 hint = table.closest(s.label)
                 problems.append(Problem(name, tier.name, s.start, f"unknown label {s.label!r}"
@@ -73,7 +74,8 @@ def check_file(af: AnnotationFile, table: LabelTable, label_tiers: list[str], al
         ordered = sorted(segs, key=lambda s: s.start)
         for a, b in zip(ordered, ordered[1:]):
             if tier.kind == "interval" and b.start < a.end - 1e-6:
-                problems.append(Problem(name, tier.name, b.start, f"overlaps the segment {a.label!r} ({a.start:.3f}-{a.end:.3f} s)"))
+                problems.append(Problem(name, tier.name, b.start,
+                                        f"overlaps the segment {a.label!r} ({a.start:.3f}-{a.end:.3f} s)"))
     if fps:
         problems += _fps_problems(af, fps, wanted)
     return problems
