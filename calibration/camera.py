@@ -15,6 +15,7 @@ import numpy as np
 from .poses import T_from_R_t, axis_angle_from_R
 
 # OpenCV's distortion vectors by length: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tau_x tau_y]]]]
+ZERO3 = np.zeros(3)
 MODELS = {4: "opencv4", 5: "opencv5", 8: "opencv8", 12: "opencv12", 14: "opencv14"}
 
 
@@ -64,12 +65,11 @@ class Camera:
 
     def project(self, points: np.ndarray, jacobian: bool = False):
         """World points (N, 3) to distorted pixels (N, 2); with jacobian, also d(pixels)/d(points) (N, 2, 3)."""
-        pts = points.reshape(-1, 1, 3).astype(np.float64)
-        px, _ = cv2.projectPoints(pts, self.rvec, self.t.astype(np.float64), self.K, self.dist)
-        px = px.reshape(-1, 2)
+        # into the camera frame first: projectPoints with a zero pose needs no rvec (a Rodrigues conversion per call)
+        cam = np.asarray(points, dtype=np.float64).reshape(-1, 3) @ self.R.T + self.t
+        px = cv2.projectPoints(cam.reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)[0].reshape(-1, 2)
         if not jacobian:
             return px
-        cam = points.reshape(-1, 3) @ self.R.T + self.t
         J_cam = self._jacobian_camera(cam)
         return px, J_cam @ self.R
 
@@ -79,8 +79,8 @@ class Camera:
         for k in range(3):
             d = np.zeros(3)
             d[k] = eps
-            hi = cv2.projectPoints((cam + d).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)[0].reshape(-1, 2)
-            lo = cv2.projectPoints((cam - d).reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)[0].reshape(-1, 2)
+            hi = cv2.projectPoints((cam + d).reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)[0].reshape(-1, 2)
+            lo = cv2.projectPoints((cam - d).reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)[0].reshape(-1, 2)
             J[:, :, k] = (hi - lo) / (2 * eps)
         return J
 
