@@ -5,7 +5,7 @@
 sources:
   label_table: datasets/visemes.yaml
 benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench]
-commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli]
+commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli, stages.landmarks.cli]
 stages:
   capture:
     run: stages.capture:run
@@ -66,3 +66,32 @@ stages:
       - {check: "rot_err_deg < 0.05", severity: warn, optional: true}
       - {check: "trans_err_mm < 0.5", severity: warn, optional: true}
       - {check: "ray_err_deg < 0.05", severity: warn, optional: true}
+  landmark_predictor:
+    run: stages.landmark_predictor:run
+    description: >-
+      The actor-specific 68-point predictor (dlib's ERT trainer) from the recording's landmark annotations
+      (landmarks/: iBUG .pts or dlib XML; for the synthetic studio, ground truth on at most 5 % of the frames),
+      with its learning curve; the pretrained model where there are none.
+    inputs: [capture]
+    select:
+      capture: ["landmarks/**"]
+    sources:
+      recording: {include: ["landmarks/**"], optional: true}
+    params_model: stages.landmarks.params:PredictorParams
+    checks:
+      - {check: "heldout_nme_io < 0.05", severity: warn, optional: true}
+  landmarks:
+    run: stages.landmarks:run
+    description: >-
+      68 points in every camera of every frame (HOG boxes, then boxes from the triangulated head of the frame
+      before), robust multi-view triangulation, and a confidence per point and view for the tracker.
+    inputs: [capture, calibrate, landmark_predictor]
+    select:
+      capture: [session.json, "frames/**", "ground_truth/**"]
+      calibrate: [cameras.json]
+    fan_out: {item: frame, chunk_size: 16, over: [capture]}
+    params_model: stages.landmarks.params:LandmarksParams
+    checks:
+      - {check: "detect_rate > 0.9", severity: error}
+      - {check: "reprojection_px < 3", severity: warn}
+      - {check: "nme_io < 0.03", severity: warn, optional: true}

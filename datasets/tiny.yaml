@@ -21,3 +21,5 @@ params:
       board_captures: 24  # of the demo's fine board: a regression check, not a calibration to trust (the demo has 200)
   calibrate:
     coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable
+  landmark_predictor:
+    min_faces: 12  # 3 annotated frames x 6 cameras (4 % of the tiny takes); the demo has some 20 frames x 12 cameras

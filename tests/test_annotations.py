@@ -154,6 +154,9 @@ def test_synthetic_annotations_round_trip_to_ground_truth(tiny, tmp_path):
             assert labels.tolist() == truth["frame_labels"], ext
 
 
+ALL_CACHED = {s: "cached" for s in ("capture", "facemodel", "annotations", "calibrate", "landmark_predictor", "landmarks")}
+
+
 def _status(spec: Path, store: Path) -> dict:
     out = json.loads(facestudio("status", "--dataset", str(spec), "--store", str(store), "--json").stdout)
     return {k: v["state"] for k, v in out["stages"].items()}
@@ -170,7 +173,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     first_label = text.split("<ANNOTATION_VALUE>")[1].split("<")[0]
     fixed = "a" if first_label != "a" else "E"
     eaf.write_text(text.replace(f"<ANNOTATION_VALUE>{first_label}<", f"<ANNOTATION_VALUE>{fixed}<", 1))
-    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "stale", "calibrate": "cached"}
+    assert _status(spec, store) == {**ALL_CACHED, "annotations": "stale"}
     second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
     assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"annotations"}
     art = store / "annotations" / second["stages"]["annotations"]["key"]
@@ -183,7 +186,30 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     third = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
     assert third["stages"]["annotations"]["state"] == "ran"
     assert third["stages"]["annotations"]["digest"] == second["stages"]["annotations"]["digest"]
-    assert _status(spec, store) == {"capture": "cached", "facemodel": "cached", "annotations": "cached", "calibrate": "cached"}
+    assert _status(spec, store) == ALL_CACHED
+
+
+def test_landmark_fix_retrains_the_predictor_and_reruns_only_the_landmarks(tiny, tmp_path):
+    """The correction loop: a technician moves a point in one annotated frame of the recording's landmarks/."""
+    from stages.landmarks.annotation_io import read_pts, write_pts
+
+    rec = tmp_path / "recording"
+    facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
+    spec, store = rec / "dataset.yaml", tmp_path / "store"
+    first = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    assert first["ok"] and first["stages"]["landmarks"]["state"] == "ran"
+    pts = sorted((rec / "landmarks").rglob("*.pts"))[0]
+    points = read_pts(pts)
+    points[30] += (1.5, -0.5)
+    write_pts(pts, points)
+    assert _status(spec, store) == {**ALL_CACHED, "landmark_predictor": "stale", "landmarks": "stale"}
+    second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"landmark_predictor", "landmarks"}
+    assert second["stages"]["landmarks"]["chunks_reused"] == 0
+    lines = pts.read_text().splitlines()
+    pts.write_text("\n".join(lines[:-2] + lines[-1:]) + "\n")  # 67 points
+    proc = facestudio("run", "--dataset", str(spec), "--store", str(store), check=False)
+    assert proc.returncode == 2 and f"{pts.name}" in proc.stderr and "68 are needed" in proc.stderr
 
 
 def test_annotation_problems_in_a_run_name_the_file(tiny, tmp_path):

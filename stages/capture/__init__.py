@@ -5,7 +5,7 @@ Artifact:
     frames/<take>/<camera>/<n>.png    the frame store (decoded once)
     calib/<camera>/<n>.png            board captures
     recording/                        synthetic only: the studio layout that was ingested (export-recording copies it)
-    rig/, annotations/                synthetic only: the actor rig and the annotators' files
+    rig/, annotations/, landmarks/    synthetic only: the actor rig, the annotators' files, the landmark clicks (ground truth)
     ground_truth/                     synthetic (or an exported synthetic recording) only; read via stages.ground_truth
 """
 
@@ -60,6 +60,12 @@ def run(ctx: StageContext) -> None:
     t0 = time.perf_counter()
     session = ingest(recording, ctx.out_dir, workers=p.decode_workers, progress=progress.advance)
     decode_seconds = time.perf_counter() - t0
+    if p.mode == "synthetic":
+        from .synthetic import write_landmark_clicks
+
+        ctx.metrics["landmark_clicks"] = write_landmark_clicks(root, ctx.out_dir / "frames", spec.landmark_clicks_fraction)
+        if (root / "landmarks").is_dir():
+            shutil.copytree(root / "landmarks", ctx.out_dir / "landmarks")
     frames = sum(session["takes"].values())
     ctx.metrics.update({"cameras": len(session["cameras"]), "takes": len(session["takes"]), "frames": frames,
                         "camera_frames": frames * len(session["cameras"]),

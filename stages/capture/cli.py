@@ -34,7 +34,8 @@ def export_recording(args: argparse.Namespace) -> int:
             "description": f"the synthetic recording of {dataset.name}, exported in the studio layout",
             "dag": os.path.relpath(dataset.dag.path, out.resolve()),
             "sources": {"recording": ".", "rig": "rig"},
-            "params": {"capture": {"mode": "recording"}}}
+            # the other stages keep the dataset's params (lens model, predictor, ...): the same recording, ingested
+            "params": {**{k: v for k, v in dataset.spec.params.items() if k != "capture"}, "capture": {"mode": "recording"}}}
     (out / "dataset.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
     print(f"wrote {out} and {out / 'dataset.yaml'}")
     return 0

@@ -66,6 +66,9 @@ class SyntheticSpec(BaseModel):
     blur_sigma: float = 0.5
     supersample: int = 2
     texture_size: int = 1024
+    # the technician's landmark clicks the synthetic studio stands in for: ground truth on this share of
+    # each take's frames, in every camera (the actor predictor trains on them; the rest is scored)
+    landmark_clicks_fraction: float = Field(0.04, ge=0.0, le=0.05)
 
     @field_validator("board")
     @classmethod
@@ -236,3 +239,30 @@ def _write_annotations(folder: Path, take: Take, fps: float) -> None:
     tiers = {name: ivs for name, ivs in tiers.items() if ivs}
     write_eaf(folder / f"{take.name}.eaf", tiers, media=f"../takes/{take.name}")
     write_textgrid(folder / f"{take.name}.TextGrid", tiers, take.frames / fps)
+
+
+def write_landmark_clicks(recording: Path, frames: Path, fraction: float) -> int:
+    """landmarks/<take>/<camera>/<frame>.png + .pts in the recording: the ground truth of `fraction` of each
+    take's frames (evenly spread, every camera), on the frames as decoded, as a technician would click
+    them. Returns the number of faces written."""
+    import shutil
+
+    from stages.ground_truth import GroundTruth
+    from stages.landmarks.annotation_io import write_pts
+
+    from .session import Session
+
+    session = Session.load(frames.parent)
+    gt = GroundTruth(recording / "ground_truth")
+    written = 0
+    for take, count in session.takes.items():
+        picks = np.linspace(0, count - 1, int(fraction * count) + 2)[1:-1].round().astype(int) if fraction else []
+        truth = gt.take(take)["landmarks2d"]
+        for f in picks:
+            for c, camera in enumerate(session.cameras):
+                target = recording / "landmarks" / take / camera / f"{f:06d}.png"
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(frames / take / camera / f"{f:06d}.png", target)
+                write_pts(target.with_suffix(".pts"), truth[f, c])
+                written += 1
+    return written

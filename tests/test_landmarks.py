@@ -1,0 +1,127 @@
+"""The landmarks stages: the pretrained model on real photos, the tiny preset end to end, multi-view checks,
+the correction loop's export."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import facestudio, shared_dataset
+
+
+def _iou(a, b) -> float:
+    ax, ay = a[0] + a[2], a[1] + a[3]
+    bx, by = b[0] + b[2], b[1] + b[3]
+    inter = max(0.0, min(ax, bx) - max(a[0], b[0])) * max(0.0, min(ay, by) - max(a[1], b[1]))
+    return inter / (a[2] * a[3] + b[2] * b[3] - inter)
+
+
+def test_pretrained_model_finds_every_annotated_face_of_dlib_faces_train(tmp_path):
+    """The file's points come from the same pretrained model (its own comment says so): this checks the
+    loading, the detector and the pipeline of `landmarks-images`, not the model's accuracy."""
+    from stages.landmarks.annotation_io import read_dlib_xml
+
+    folder = shared_dataset("dlib-faces-train")
+    annotated = read_dlib_xml(folder / "training_with_face_landmarks.xml")
+    assert len(annotated) == 18
+    out = tmp_path / "faces.json"
+    facestudio("landmarks-images", "--out", str(out), *[str(p) for p in sorted(folder.glob("*.jpg"))])
+    found = {p["file"].rsplit("/", 1)[-1]: p["faces"] for p in json.loads(out.read_text())["images"]}
+    assert sum(len(f) for f in found.values()) == 18
+    for a in annotated:
+        face = max(found[a.image.name], key=lambda f: _iou(f["box"], a.box))
+        assert _iou(face["box"], a.box) > 0.6, a.image.name
+        distance = np.linalg.norm(np.array(face["points"]) - a.points, axis=1).mean()
+        assert distance < 2.0, (a.image.name, distance)
+
+
+def test_landmarks_images_names_an_unreadable_image(tmp_path):
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"not a png")
+    proc = facestudio("landmarks-images", "--out", str(tmp_path / "x.json"), str(bad), check=False)
+    assert proc.returncode == 2 and "broken.png: cannot read this image" in proc.stderr
+
+
+def test_tiny_preset_landmarks_end_to_end(tiny):
+    from stages.landmarks.artifact import LandmarksArtifact
+
+    predictor = json.loads((tiny.artifact("landmark_predictor") / "manifest.json").read_text())["metrics"]
+    print("tiny landmark_predictor:", predictor)
+    assert predictor["actor_predictor"] == 1 and predictor["annotated_faces"] == 18  # 3 frames x 6 cameras
+    assert predictor["train_nme_io"] < 0.02 and predictor["heldout_nme_io"] < 0.08
+    m = json.loads((tiny.artifact("landmarks") / "manifest.json").read_text())["metrics"]
+    print("tiny landmarks:", m)
+    assert m["detect_rate"] == 1.0 and m["triangulated_frac"] == 1.0
+    assert m["reprojection_px"] < 2.0
+    # trained on 12 faces of 3 frames, the actor predictor already beats the generic model on this actor
+    assert m["nme_io"] < 0.045 and m["nme_io"] < 0.6 * m["nme_io_pretrained"]
+    assert m["nme_io_triangulated"] < 0.04
+    assert m["scored_camera_frames"] == m["camera_frames"] - 18  # the annotated faces are not scored
+    art = LandmarksArtifact.load(tiny.artifact("landmarks"))
+    session = json.loads((tiny.artifact("capture") / "session.json").read_text())
+    assert art.cameras == tuple(session["cameras"]) and art.takes == session["takes"] and art.predictor == "actor"
+    take = art.take("speech01")
+    T, C = session["takes"]["speech01"], len(session["cameras"])
+    assert take.points.shape == (T, C, 68, 2) and take.points3d.shape == (T, 68, 3) and take.confidence.shape == (T, C, 68)
+    # every chunk of 16 frames starts from the detector, and follows the head after
+    sources = np.array([[take.box_source_name(t, c) for c in range(C)] for t in range(T)])
+    assert (sources[::16] == "hog").all()
+    assert (np.delete(sources, np.s_[::16], axis=0) == "previous").all()
+    assert 0.3 < take.confidence.mean() <= 1.0
+
+
+def test_a_corrupted_camera_is_rejected_and_gets_no_confidence(tiny):
+    """One camera's points replaced by noise: its views are outliers, the 3-D points stay within twice
+    their clean error against the ground truth."""
+    from calibration.exports import read_cameras_json
+    from stages.ground_truth import ground_truth
+    from stages.landmarks.artifact import LandmarksArtifact
+    from stages.landmarks.multiview import _triangulate, view_confidence
+
+    art = LandmarksArtifact.load(tiny.artifact("landmarks"))
+    by_id = {c.id: c for c in read_cameras_json(tiny.artifact("calibrate") / "cameras.json")}
+    cameras = [by_id[c] for c in art.cameras]
+    take = art.take("speech01")
+    gt = ground_truth(tiny.artifact("capture"))
+    # calibrate's world is not the studio's: compare both in the first camera's frame
+    true_cam = gt.cameras[art.cameras[0]]
+    truth = gt.take("speech01")["landmarks3d"] @ true_cam.R.T + true_cam.t
+
+    def error(points3d: np.ndarray, t: int) -> float:
+        return float(np.linalg.norm(points3d @ cameras[0].R.T + cameras[0].t - truth[t], axis=1).mean())
+
+    rng = np.random.default_rng(0)
+    clean, corrupted, confidence = [], [], []
+    for t in range(0, len(take.points), 5):
+        pts = take.points[t].copy()
+        clean.append(error(_triangulate(cameras, pts, 4.0).points, t))
+        pts[2] = rng.uniform([0, 0], [cameras[2].width, cameras[2].height], size=(68, 2))
+        tri = _triangulate(cameras, pts, 4.0)
+        corrupted.append(error(tri.points, t))
+        confidence.append(view_confidence(tri.points, tri.reprojection_px, tri.inliers, cameras, 2.0))
+    confidence = np.array(confidence)
+    print(f"3-D error clean {np.mean(clean) * 1000:.2f} mm, one camera noise {np.mean(corrupted) * 1000:.2f} mm")
+    assert np.mean(clean) < 0.005  # the predictor's error (3.7 mm measured), seen from six cameras 1 m away
+    assert np.mean(corrupted) < 2 * np.mean(clean)
+    assert confidence[:, 2].mean() < 0.02 and confidence[:, [0, 1, 3, 4, 5]].mean() > 0.3
+
+
+def test_landmarks_export_writes_the_least_confident_frames(tiny_copy, tmp_path):
+    from stages.landmarks.annotation_io import read_pts
+    from stages.landmarks.artifact import LandmarksArtifact
+
+    out = tmp_path / "to-correct"
+    facestudio("landmarks-export", "--dataset", "datasets/tiny.yaml", "--store", str(tiny_copy.store), "--worst", "5",
+               "--out", str(out))
+    listing = json.loads((out / "worst.json").read_text())
+    assert len(listing) == 5
+    assert [r["confidence"] for r in listing] == sorted(r["confidence"] for r in listing)
+    art = LandmarksArtifact.load(tiny_copy.artifact("landmarks"))
+    everything = np.sort(np.concatenate([art.take(t).confidence.mean(axis=-1).ravel() for t in art.takes]))
+    assert listing[-1]["confidence"] == pytest.approx(everything[4])
+    for row in listing:
+        image = out / row["image"]
+        assert image.is_file()
+        points = art.take(row["take"]).points[row["frame"], art.cameras.index(row["camera"])]
+        np.testing.assert_allclose(read_pts(image.with_suffix(".pts")), points, atol=1e-3)
