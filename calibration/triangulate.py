@@ -36,7 +36,8 @@ class Triangulation:
     """Triangulated points and how each camera's observation fits them."""
 
     points: np.ndarray  # (N, 3) world points, metres; NaN where fewer than min_views inlier views
-    reprojection_px: np.ndarray  # (C, N) observation to projection distance; NaN where not observed or no point
+    # (C, N) observation to projection distance in pixels; NaN where not observed, no point, or behind the camera
+    reprojection_px: np.ndarray
     inliers: np.ndarray  # (C, N) bool: the views the final point was fitted to
 
     @property

@@ -19,7 +19,7 @@ def ring_cameras(count: int = 12, radius_m: float = 1.0) -> list[Camera]:
     for k, angle in enumerate(np.linspace(0, 2 * np.pi, count, endpoint=False)):
         centre = np.array([radius_m * np.sin(angle), 0.1 * np.cos(3 * angle), radius_m * np.cos(angle)])
         forward = -centre / np.linalg.norm(centre)
-        right = np.cross([0.0, -1.0, 0.0], forward)  # camera y points down the world's up
+        right = np.cross([0.0, -1.0, 0.0], forward)  # x = y cross z, with the camera's y down: minus world up
         right /= np.linalg.norm(right)
         R = np.stack([right, np.cross(forward, right), forward])
         K = np.array([[1000.0 + 5 * k, 0, 320.0 + k], [0, 998.0 + 5 * k, 240.0 - k], [0, 0, 1]])
@@ -40,6 +40,7 @@ def scene() -> tuple[list[Camera], np.ndarray, np.ndarray, np.ndarray]:
 
 
 def rms_m(estimate: np.ndarray, truth: np.ndarray) -> float:
+    """Root mean square 3-D distance, metres."""
     return float(np.sqrt(np.mean(np.sum((estimate - truth) ** 2, axis=1))))
 
 
