@@ -4,7 +4,7 @@
 # for what imports cannot show: the code digest already follows every project module the stage imports).
 sources:
   label_table: datasets/visemes.yaml
-benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench]
+benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench, stages.landmarks.bench]
 commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli, stages.landmarks.cli]
 stages:
   capture:
@@ -95,3 +95,23 @@ stages:
       - {check: "detect_rate > 0.9", severity: error}
       - {check: "reprojection_px < 3", severity: warn}
       - {check: "nme_io < 0.03", severity: warn, optional: true}
+  track:
+    run: stages.track:run
+    description: >-
+      Head pose (pose6) and the 15 PCA weights of every frame: Levenberg-Marquardt on the landmark term of
+      Eq. 4 (confidence-weighted, Huber) with an L2 prior on b, each chunk registered afresh from the
+      triangulated landmarks and warm-started frame to frame.
+    inputs: [capture, calibrate, facemodel, landmarks]
+    select:
+      capture: [session.json, "frames/**", "ground_truth/**", "rig/**"]
+      calibrate: [cameras.json]
+      facemodel: [model.npz]
+    fan_out: {item: frame, chunk_size: 16, over: [capture]}
+    params_model: stages.track.params:TrackParams
+    checks:
+      - {check: "tracked_frac > 0.95", severity: error}
+      - {check: "landmark_rmse_px < 4", severity: warn}
+      - {check: "rot_err_deg < 0.3", severity: warn, optional: true}
+      - {check: "trans_err_mm < 1.0", severity: warn, optional: true}
+      - {check: "vertex_rmse_mm < 1.5", severity: warn, optional: true}
+      - {check: "blend_rmse < 0.15", severity: warn, optional: true}

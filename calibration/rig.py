@@ -213,6 +213,15 @@ def _alignment(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[np.nda
     return Vt.T @ D @ U.T, me, mg
 
 
+def world_alignment(estimate: list[Camera], truth: dict[str, Camera]) -> np.ndarray:
+    """T_truth_estimate: the 4x4 rigid transform taking the estimated world into the true one (the
+    alignment of the camera centres), to compare anything placed in the estimated world with the truth."""
+    A, me, mg = _alignment(estimate, truth)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = A, mg - A @ me
+    return T
+
+
 def pose_errors(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[float, float]:
     """Worst rotation (degrees) and camera-centre (mm) error after the rigid alignment of the centres."""
     A, me, mg = _alignment(estimate, truth)

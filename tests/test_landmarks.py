@@ -125,3 +125,44 @@ def test_landmarks_export_writes_the_least_confident_frames(tiny_copy, tmp_path)
         assert image.is_file()
         points = art.take(row["take"]).points[row["frame"], art.cameras.index(row["camera"])]
         np.testing.assert_allclose(read_pts(image.with_suffix(".pts")), points, atol=1e-3)
+
+
+def _predictor_ctx(capture, out, params: dict):
+    import logging
+
+    from pipeline.context import InputArtifact, Progress, StageContext
+
+    out.mkdir()
+    return StageContext("landmark_predictor", params, {"capture": InputArtifact("capture", "k", "d", capture)}, {}, out,
+                        logging.getLogger("test"), Progress())
+
+
+def _annotate(folder, faces: int) -> None:
+    import cv2
+
+    from stages.landmarks.annotation_io import write_pts
+
+    rng = np.random.default_rng(1)
+    for n in range(faces):
+        path = folder / "take" / "cam" / f"{n:06d}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), np.full((120, 160, 3), 128, np.uint8))
+        write_pts(path.with_suffix(".pts"), rng.uniform(20, 100, size=(68, 2)))
+
+
+def test_too_few_annotations_fall_back_or_fail_by_the_params(tmp_path):
+    from pipeline.errors import UserError
+    from stages.landmark_predictor import run
+    from stages.landmark_predictor.model import TrainedPredictor
+
+    capture = tmp_path / "capture"
+    _annotate(capture / "landmarks", 3)
+    ctx = _predictor_ctx(capture, tmp_path / "auto", {"predictor": "auto", "min_faces": 20})
+    run(ctx)
+    chosen = TrainedPredictor.load(ctx.out_dir)
+    assert chosen.kind == "pretrained" and "3 annotated faces" in chosen.reason and ctx.metrics["annotated_faces"] == 3
+    with pytest.raises(UserError, match="landmarks: 3 annotated faces, fewer than min_faces = 20: too few to train"):
+        run(_predictor_ctx(capture, tmp_path / "actor", {"predictor": "actor", "min_faces": 20}))
+    (capture / "landmarks" / "take" / "cam" / "000001.png").write_bytes(b"broken")
+    with pytest.raises(UserError, match="000001.png: cannot decode the image that 000001.pts annotates"):
+        run(_predictor_ctx(capture, tmp_path / "broken", {"predictor": "actor", "min_faces": 2}))

@@ -1,0 +1,77 @@
+"""track: head pose (pose6, model to calibrate's world) and the 15 PCA weights b of every frame.
+
+A fan-out over the frames of each take, like landmarks; each chunk registers its first frame afresh
+(rigid fit to the triangulated landmarks) and warm-starts the rest, so chunks are cached and computed
+in any order. The objective is the landmark and prior terms of the paper's Eq. 4 (solve.py). run()
+joins the chunks per take (artifact.py, read by TrackArtifact), records the metrics, draws the report.
+With a synthetic recording's ground truth, each chunk also scores pose, mesh and weights (scoring.py).
+"""
+
+from __future__ import annotations
+
+from pipeline.context import Item, StageContext
+
+
+def items(ctx: StageContext) -> list[Item]:
+    from stages.landmarks import items as frame_items
+
+    return frame_items(ctx)
+
+
+def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
+    import time
+
+    import numpy as np
+
+    from calibration.exports import read_cameras_json
+    from stages.capture.session import Session
+    from stages.facemodel.model import FaceModel
+    from stages.ground_truth import ground_truth
+    from stages.landmarks.artifact import LandmarksArtifact
+
+    from .params import TrackParams
+    from .scoring import score_chunk
+    from .solve import track_frames
+
+    p = TrackParams.model_validate(ctx.params)
+    capture = ctx.inputs["capture"]
+    session = Session.load(capture.path)
+    by_id = {c.id: c for c in read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"))}
+    cameras = [by_id[c] for c in session.cameras]
+    model = FaceModel.load(ctx.inputs["facemodel"].file("model.npz"))
+    spread = model.singular_values[:len(model.basis)] / np.sqrt(len(model.target_names))
+    take = chunk[0].group
+    frames = np.array([int(i.id.rsplit("/", 1)[1]) for i in chunk])
+    lm = LandmarksArtifact.load(ctx.inputs["landmarks"].path).take(take)
+    started = time.perf_counter()
+    track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames], lm.confidence[frames],
+                         lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap)
+    ctx.metrics.update({"seconds": time.perf_counter() - started, "frames": len(frames)})
+    arrays = {"frames": frames}
+    gt = ground_truth(capture.path)
+    if gt is not None:
+        arrays.update(score_chunk(gt, capture.file("rig"), take, frames, cameras, model, track))
+    out = ctx.out_dir / take
+    out.mkdir(parents=True)
+    track.save(out / f"{frames[0]:06d}.npz")
+    np.savez_compressed(out / f"{frames[0]:06d}.truth.npz", **arrays)
+
+
+def run(ctx: StageContext) -> None:
+    from stages.capture.session import Session
+    from stages.facemodel.model import FaceModel
+
+    from .artifact import write_index
+    from .params import TrackParams
+    from .report import write_report
+    from .scoring import join_chunks, stage_metrics
+
+    p = TrackParams.model_validate(ctx.params)
+    session = Session.load(ctx.inputs["capture"].path)
+    model = FaceModel.load(ctx.inputs["facemodel"].file("model.npz"))
+    takes = join_chunks(ctx.chunks)
+    for take, (track, _) in takes.items():
+        track.save(ctx.out_dir / "takes" / f"{take}.npz")
+    write_index(ctx.out_dir, list(session.cameras), len(model.basis), {t: len(tr.pose) for t, (tr, _) in takes.items()})
+    ctx.metrics.update(stage_metrics(ctx.chunks, takes))
+    write_report(ctx, session, model, takes, p)

@@ -1,0 +1,104 @@
+"""The track stage's figures: per chunk against a synthetic recording's ground truth, and for the whole stage.
+
+Ground truth lives in the studio's world, the tracked pose in calibrate's: both are compared in the
+true world after the rigid alignment of the calibrated camera centres to the true ones
+(calibration.rig.world_alignment). Vertices are scored over the face surface (the face rig's skin,
+not the teeth and tongue inside the mouth); basis_floor is the error the 15-component basis cannot
+avoid (the true deformation minus its projection onto B), the best any tracker could do.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from calibration.camera import Camera
+from calibration.poses import T_from_pose6, transform_points
+from calibration.rig import world_alignment
+from pipeline.context import ChunkResult
+from stages.facemodel.model import FaceModel
+from stages.facemodel.posing import deformed
+from stages.ground_truth import GroundTruth
+
+from .artifact import TakeTrack
+
+
+def _angle_deg(R: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
+
+
+def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray, cameras: list[Camera],
+                model: FaceModel, track: TakeTrack) -> dict[str, np.ndarray]:
+    from stages.capture.face_rig import PART_SKIN, load_face_rig
+
+    truth = gt.take(take)
+    face_rig = load_face_rig(rig_folder)
+    T_gt_cal = world_alignment(cameras, gt.cameras)
+    T_track = T_gt_cal @ T_from_pose6(np.nan_to_num(track.pose))  # (T, 4, 4) in the true world
+    T_true = T_from_pose6(truth["pose"][frames])
+    dR = np.einsum("tji,tjk->tik", T_true[:, :3, :3], T_track[:, :3, :3])
+    rot = np.where(track.tracked, _angle_deg(dR), np.nan)
+    trans = np.where(track.tracked, np.linalg.norm(T_track[:, :3, 3] - T_true[:, :3, 3], axis=1) * 1000, np.nan)
+    skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
+    vertex = np.full(len(frames), np.nan)
+    floor = np.full(len(frames), np.nan)
+    b_true = np.full((len(frames), len(model.basis)), np.nan)
+    if len(face_rig.vertices) == len(model.x0):
+        flat = model.basis.reshape(len(model.basis), -1)
+        for i, f in enumerate(frames):
+            local = face_rig.deformed(truth["weights"][f])
+            coefficients = flat @ (local - model.x0).ravel()  # B is orthonormal: the projection's weights
+            b_true[i] = coefficients
+            best = deformed(model.x0, model.basis, coefficients)
+            floor[i] = np.sqrt(((best - local)[skin] ** 2).sum(1).mean()) * 1000
+            if track.tracked[i]:
+                mine = transform_points(T_track[i], deformed(model.x0, model.basis, track.b[i]))
+                true_world = transform_points(T_true[i], local)
+                vertex[i] = np.sqrt(((mine - true_world)[skin] ** 2).sum(1).mean()) * 1000
+    return {"rot_err_deg": rot, "trans_err_mm": trans, "vertex_rmse_mm": vertex, "basis_floor_mm": floor, "b_true": b_true}
+
+
+def join_chunks(chunks: list[ChunkResult]) -> dict[str, tuple[TakeTrack, dict[str, np.ndarray]]]:
+    parts: dict[str, list[tuple[int, TakeTrack, dict]]] = {}
+    for chunk in chunks:
+        take, first = chunk.items[0].group, int(chunk.items[0].id.rsplit("/", 1)[1])
+        folder = chunk.path / take
+        with np.load(folder / f"{first:06d}.truth.npz") as data:
+            extras = {k: data[k] for k in data.files}
+        parts.setdefault(take, []).append((first, TakeTrack.load(folder / f"{first:06d}.npz"), extras))
+    out = {}
+    for take, runs in parts.items():
+        runs.sort(key=lambda r: r[0])
+        out[take] = (TakeTrack.concatenate([r[1] for r in runs]),
+                     {k: np.concatenate([r[2][k] for r in runs]) for k in runs[0][2]})
+    return out
+
+
+def stage_metrics(chunks: list[ChunkResult], takes: dict[str, tuple[TakeTrack, dict]]) -> dict[str, float]:
+    tracks = [t for t, _ in takes.values()]
+    tracked = np.concatenate([t.tracked for t in tracks])
+    frames = sum(c.metrics["frames"] for c in chunks)
+    rmse = np.concatenate([t.rmse_px for t in tracks])
+    metrics = {"frames": frames, "fps": frames / max(sum(c.metrics["seconds"] for c in chunks), 1e-9),
+               "tracked_frac": float(tracked.mean()),
+               "converged_frac": float(np.concatenate([t.converged for t in tracks])[tracked].mean()),
+               "landmark_rmse_px": float(np.sqrt(np.mean(rmse[tracked] ** 2))),
+               "iterations_mean": float(np.concatenate([t.iterations for t in tracks])[tracked].mean())}
+    extras = [e for _, e in takes.values()]
+    if extras and "rot_err_deg" in extras[0]:
+        joined = {k: np.concatenate([e[k] for e in extras]) for k in extras[0] if k != "frames"}
+        metrics.update({"rot_err_deg": float(np.nanmean(joined["rot_err_deg"])),
+                        "trans_err_mm": float(np.nanmean(joined["trans_err_mm"]))})
+        if np.isfinite(joined["vertex_rmse_mm"]).any():
+            b = np.concatenate([t.b for t in tracks])
+            truth = joined["b_true"]
+            spread = truth[tracked].std(axis=0)
+            # a component the recording hardly moves has no scale of its own to be measured in
+            used = spread > 0.01 * spread.max()
+            metrics.update({"vertex_rmse_mm": float(np.sqrt(np.nanmean(joined["vertex_rmse_mm"] ** 2))),
+                            "basis_floor_mm": float(np.sqrt(np.nanmean(joined["basis_floor_mm"] ** 2))),
+                            "blend_rmse": float(np.sqrt(np.mean(((b[tracked][:, used] - truth[tracked][:, used])
+                                                                 / spread[used]) ** 2))),
+                            "blend_components": int(used.sum())})
+    return metrics

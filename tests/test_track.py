@@ -1,0 +1,112 @@
+"""The tracker: posed_mesh and its Jacobian, the per-frame solve on exact and corrupted data, the tiny preset."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from calibration.camera import Camera
+from calibration.poses import T_from_pose6
+from stages.facemodel.posing import perturbed, posed_mesh
+from stages.track.solve import fit_frame, rigid_start
+
+
+@pytest.fixture
+def model():
+    rng = np.random.default_rng(3)
+    x0 = rng.normal(scale=0.05, size=(200, 3))
+    basis = np.linalg.qr(rng.normal(size=(600, 15)))[0].T.reshape(15, 200, 3)  # orthonormal, as PCA gives
+    landmarks = rng.choice(200, size=68, replace=False)
+    spread = np.linspace(0.02, 0.002, 15)
+    return x0, basis, landmarks, spread
+
+
+def _cameras(n: int = 6) -> list[Camera]:
+    from stages.capture.studio import look_at
+
+    cams = []
+    for i, az in enumerate(np.linspace(-0.8, 0.8, n)):
+        R, t = look_at(np.array([np.sin(az), 0.1 * (i % 2), np.cos(az)]), np.zeros(3))
+        K = np.array([[900.0, 0, 320], [0, 900, 240], [0, 0, 1]])
+        cams.append(Camera(f"c{i}", 640, 480, K, np.array([-0.1, 0.05, 0.0, 0.0]), R, t))
+    return cams
+
+
+def test_posed_mesh_jacobian_matches_finite_differences(model):
+    x0, basis, landmarks, _ = model
+    pose = np.array([0.01, -0.02, 0.03, 0.3, -0.5, 0.2])
+    b = np.linspace(-0.01, 0.01, 15)
+    world, J = posed_mesh(x0, basis, pose, b, landmarks, jacobian=True)
+    np.testing.assert_allclose(world, (T_from_pose6(pose)[:3, :3] @ (x0[landmarks] + np.tensordot(b, basis[:, landmarks], 1)).T).T
+                               + pose[:3], atol=1e-12)
+    eps = 1e-6
+    for k in range(21):
+        step = np.zeros(21)
+        step[k] = eps
+        hi = posed_mesh(x0, basis, perturbed(pose, step), b + step[6:], landmarks)
+        lo = posed_mesh(x0, basis, perturbed(pose, -step), b - step[6:], landmarks)
+        np.testing.assert_allclose(J[:, :, k], (hi - lo) / (2 * eps), atol=1e-7)
+
+
+def test_a_frame_is_recovered_from_exact_landmarks(model):
+    x0, basis, landmarks, spread = model
+    cams = _cameras()
+    truth_pose = np.array([0.005, -0.01, 0.02, 0.1, -0.2, 0.05])
+    truth_b = spread * np.linspace(-1.5, 1.5, 15)
+    world = posed_mesh(x0, basis, truth_pose, truth_b, landmarks)
+    points = np.stack([c.project(world) for c in cams])
+    start = rigid_start(x0[landmarks], world + np.random.default_rng(0).normal(scale=0.002, size=world.shape))
+    fit = fit_frame(cams, x0, basis, spread, landmarks, points, np.ones((6, 68)), start, np.zeros(15), gamma=0.0,
+                    iterations=50, tolerance=1e-14)
+    assert fit.converged and fit.rmse_px < 1e-6
+    np.testing.assert_allclose(fit.pose6, truth_pose, atol=1e-7)
+    np.testing.assert_allclose(fit.b, truth_b, atol=1e-7)
+
+
+def test_one_camera_of_noise_leaves_the_errors_within_twice_the_clean_ones(model):
+    """Landmark noise of 1 px in every camera; then one camera replaced by garbage and given the confidence
+    the landmarks stage gives an outlier view (zero), and as a harder case its full weight (Huber alone)."""
+    x0, basis, landmarks, spread = model
+    cams = _cameras()
+    rng = np.random.default_rng(1)
+    truth_pose = np.array([0.0, 0.01, -0.01, -0.1, 0.15, 0.0])
+    truth_b = spread * rng.normal(size=15)
+    world = posed_mesh(x0, basis, truth_pose, truth_b, landmarks)
+    points = np.stack([c.project(world) for c in cams]) + rng.normal(scale=1.0, size=(6, 68, 2))
+    start = rigid_start(x0[landmarks], world)
+
+    def vertex_error(confidence, pts) -> float:
+        fit = fit_frame(cams, x0, basis, spread, landmarks, pts, confidence, start, np.zeros(15), gamma=1.0)
+        return float(np.sqrt(((posed_mesh(x0, basis, fit.pose6, fit.b) - posed_mesh(x0, basis, truth_pose, truth_b)) ** 2)
+                             .sum(1).mean()))
+
+    clean = vertex_error(np.ones((6, 68)), points)
+    corrupted = points.copy()
+    corrupted[2] = rng.uniform([0, 0], [640, 480], size=(68, 2))
+    weighted = np.ones((6, 68))
+    weighted[2] = 0.0
+    print(f"vertex RMS clean {clean * 1000:.3f} mm, outlier camera at zero weight {vertex_error(weighted, corrupted) * 1000:.3f} "
+          f"mm, at full weight {vertex_error(np.ones((6, 68)), corrupted) * 1000:.3f} mm")
+    assert vertex_error(weighted, corrupted) < 2 * clean
+    assert vertex_error(np.ones((6, 68)), corrupted) < 4 * clean  # Huber bounds what the garbage can pull
+
+
+def test_tiny_preset_track_end_to_end(tiny):
+    from stages.track.artifact import TrackArtifact
+
+    m = json.loads((tiny.artifact("track") / "manifest.json").read_text())["metrics"]
+    print("tiny track:", m)
+    assert m["tracked_frac"] == 1.0 and m["converged_frac"] > 0.95
+    assert m["landmark_rmse_px"] < 2.5
+    # landmarks-only on the tiny preset (12 training faces, six cameras in one ring); the issue's targets
+    # are for the demo with the photometric term, which this tracker does not have yet
+    assert m["rot_err_deg"] < 2.5 and m["trans_err_mm"] < 5.0 and m["vertex_rmse_mm"] < 10.0
+    assert m["basis_floor_mm"] < 0.1  # the procedural rig's 16 targets are nearly spanned by 15 components
+    art = TrackArtifact.load(tiny.artifact("track"))
+    session = json.loads((tiny.artifact("capture") / "session.json").read_text())
+    assert art.takes == session["takes"] and art.components == 15
+    take = art.take("speech01")
+    assert take.pose.shape == (session["takes"]["speech01"], 6) and take.b.shape == (session["takes"]["speech01"], 15)
+    assert take.tracked.all() and not take.interpolated.any()
