@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import ast
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
@@ -34,8 +35,16 @@ def write_cameras_json(path: Path, cameras: list[Camera], extra: dict | None = N
                                 "cameras": [c.to_json() for c in cameras], **(extra or {})}, indent=1))
 
 
-def read_cameras_json(path: Path) -> list[Camera]:
-    return [Camera.from_json(c) for c in json.loads(path.read_text())["cameras"]]
+def read_cameras_json(path: Path, order: Sequence[str] | None = None) -> list[Camera]:
+    """The cameras of a cameras.json; with `order` (camera ids), those cameras in that order."""
+    cameras = [Camera.from_json(c) for c in json.loads(path.read_text())["cameras"]]
+    if order is None:
+        return cameras
+    by_id = {c.id: c for c in cameras}
+    missing = [c for c in order if c not in by_id]
+    if missing:
+        raise CalibrationError(f"{path}: no camera {', '.join(missing)}: calibrate the recording's cameras again")
+    return [by_id[c] for c in order]
 
 
 def write_opencv_yaml(path: Path, cameras: list[Camera]) -> None:

@@ -191,7 +191,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
 
 def test_landmark_fix_retrains_the_predictor_and_reruns_only_the_landmarks(tiny, tmp_path):
     """The correction loop: a technician moves a point in one annotated frame of the recording's landmarks/."""
-    from stages.landmarks.annotation_io import read_pts, write_pts
+    from stages.landmark_files import read_pts, write_pts
 
     rec = tmp_path / "recording"
     facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))

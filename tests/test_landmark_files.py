@@ -12,7 +12,7 @@ import pytest
 from conftest import shared_dataset
 
 from pipeline.errors import UserError
-from stages.landmarks.annotation_io import (
+from stages.landmark_files import (
     N_POINTS,
     LandmarkAnnotation,
     check_inside,

@@ -20,7 +20,7 @@ def _iou(a, b) -> float:
 def test_pretrained_model_finds_every_annotated_face_of_dlib_faces_train(tmp_path):
     """The file's points come from the same pretrained model (its own comment says so): this checks the
     loading, the detector and the pipeline of `landmarks-images`, not the model's accuracy."""
-    from stages.landmarks.annotation_io import read_dlib_xml
+    from stages.landmark_files import read_dlib_xml
 
     folder = shared_dataset("dlib-faces-train")
     annotated = read_dlib_xml(folder / "training_with_face_landmarks.xml")
@@ -108,7 +108,7 @@ def test_a_corrupted_camera_is_rejected_and_gets_no_confidence(tiny):
 
 
 def test_landmarks_export_writes_the_least_confident_frames(tiny_copy, tmp_path):
-    from stages.landmarks.annotation_io import read_pts
+    from stages.landmark_files import read_pts
     from stages.landmarks.artifact import LandmarksArtifact
 
     out = tmp_path / "to-correct"
@@ -140,7 +140,7 @@ def _predictor_ctx(capture, out, params: dict):
 def _annotate(folder, faces: int) -> None:
     import cv2
 
-    from stages.landmarks.annotation_io import write_pts
+    from stages.landmark_files import write_pts
 
     rng = np.random.default_rng(1)
     for n in range(faces):

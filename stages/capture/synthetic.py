@@ -248,7 +248,7 @@ def write_landmark_clicks(recording: Path, frames: Path, fraction: float) -> int
     import shutil
 
     from stages.ground_truth import GroundTruth
-    from stages.landmarks.annotation_io import write_pts
+    from stages.landmark_files import write_pts
 
     from .session import Session
 

@@ -18,7 +18,7 @@ def run(ctx: StageContext) -> None:
     import numpy as np
 
     from pipeline.errors import UserError
-    from stages.landmarks.annotation_io import check_inside, read_annotation_folder
+    from stages.landmark_files import check_inside, read_annotation_folder
     from stages.landmarks.ert import BoxConvention, train_actor_predictor
     from stages.landmarks.params import PredictorParams
 

@@ -47,8 +47,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     p = LandmarksParams.model_validate(ctx.params)
     capture = ctx.inputs["capture"]
     session = Session.load(capture.path)
-    by_id = {c.id: c for c in read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"))}
-    cameras = [by_id[c] for c in session.cameras]
+    cameras = read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"), session.cameras)
     trained_dir = ctx.inputs["landmark_predictor"].path
     trained = TrainedPredictor.load(trained_dir)
     predictor = trained.predictor(trained_dir)

@@ -54,8 +54,8 @@ def landmarks_export(args: argparse.Namespace) -> int:
     from pipeline.runner import Engine
     from pipeline.spec import load_dataset
     from pipeline.store import ArtifactStore
+    from stages.landmark_files import write_pts
 
-    from .annotation_io import write_pts
     from .artifact import LandmarksArtifact
     from .report import least_confident
 

@@ -36,8 +36,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     p = TrackParams.model_validate(ctx.params)
     capture = ctx.inputs["capture"]
     session = Session.load(capture.path)
-    by_id = {c.id: c for c in read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"))}
-    cameras = [by_id[c] for c in session.cameras]
+    cameras = read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"), session.cameras)
     model = FaceModel.load(ctx.inputs["facemodel"].file("model.npz"))
     spread = model.singular_values[:len(model.basis)] / np.sqrt(len(model.target_names))
     take = chunk[0].group
