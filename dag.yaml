@@ -106,6 +106,8 @@ stages:
       capture: [session.json, "frames/**", "ground_truth/**", "rig/**"]
       calibrate: [cameras.json]
       facemodel: [model.npz]
+    sources:
+      rig: {include: ["**"], optional: true}  # the face rig the ground truth was made with: metrics only
     fan_out: {item: frame, chunk_size: 16, over: [capture]}
     params_model: stages.track.params:TrackParams
     checks:

@@ -154,7 +154,8 @@ def test_synthetic_annotations_round_trip_to_ground_truth(tiny, tmp_path):
             assert labels.tolist() == truth["frame_labels"], ext
 
 
-ALL_CACHED = {s: "cached" for s in ("capture", "facemodel", "annotations", "calibrate", "landmark_predictor", "landmarks")}
+ALL_CACHED = {s: "cached" for s in ("capture", "facemodel", "annotations", "calibrate", "landmark_predictor", "landmarks",
+                                     "track")}
 
 
 def _status(spec: Path, store: Path) -> dict:
@@ -163,6 +164,10 @@ def _status(spec: Path, store: Path) -> dict:
 
 
 def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
+    """An exported recording run once; an annotation fix reruns annotations (and nothing when the fix
+    changes no label); a landmark fix reruns landmark_predictor, landmarks and track."""
+    from stages.landmark_files import read_pts, write_pts
+
     rec = tmp_path / "recording"
     facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
     spec, store = rec / "dataset.yaml", tmp_path / "store"
@@ -187,25 +192,15 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     assert third["stages"]["annotations"]["state"] == "ran"
     assert third["stages"]["annotations"]["digest"] == second["stages"]["annotations"]["digest"]
     assert _status(spec, store) == ALL_CACHED
-
-
-def test_landmark_fix_retrains_the_predictor_and_reruns_only_the_landmarks(tiny, tmp_path):
-    """The correction loop: a technician moves a point in one annotated frame of the recording's landmarks/."""
-    from stages.landmark_files import read_pts, write_pts
-
-    rec = tmp_path / "recording"
-    facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
-    spec, store = rec / "dataset.yaml", tmp_path / "store"
-    first = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
-    assert first["ok"] and first["stages"]["landmarks"]["state"] == "ran"
+    # the landmark correction loop on the same store: a technician moves a point in one annotated frame
     pts = sorted((rec / "landmarks").rglob("*.pts"))[0]
     points = read_pts(pts)
     points[30] += (1.5, -0.5)
     write_pts(pts, points)
-    assert _status(spec, store) == {**ALL_CACHED, "landmark_predictor": "stale", "landmarks": "stale"}
-    second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
-    assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"landmark_predictor", "landmarks"}
-    assert second["stages"]["landmarks"]["chunks_reused"] == 0
+    assert _status(spec, store) == {**ALL_CACHED, "landmark_predictor": "stale", "landmarks": "stale", "track": "stale"}
+    fourth = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    assert {k for k, v in fourth["stages"].items() if v["state"] == "ran"} == {"landmark_predictor", "landmarks", "track"}
+    assert fourth["stages"]["landmarks"]["chunks_reused"] == 0  # a new predictor: every chunk again
     lines = pts.read_text().splitlines()
     pts.write_text("\n".join(lines[:-2] + lines[-1:]) + "\n")  # 67 points
     proc = facestudio("run", "--dataset", str(spec), "--store", str(store), check=False)

@@ -49,7 +49,10 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     arrays = {"frames": frames}
     gt = ground_truth(capture.path)
     if gt is not None:
-        arrays.update(score_chunk(gt, capture.file("rig"), take, frames, cameras, model, track))
+        # the face rig the truth was rendered with: the dataset's (an exported recording), or capture's
+        source = ctx.sources.get("rig")
+        rig = source.root if source is not None and source.root is not None else capture.file("rig")
+        arrays.update(score_chunk(gt, rig, take, frames, cameras, model, track))
     out = ctx.out_dir / take
     out.mkdir(parents=True)
     track.save(out / f"{frames[0]:06d}.npz")

@@ -33,18 +33,18 @@ def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray
     from stages.capture.face_rig import PART_SKIN, load_face_rig
 
     truth = gt.take(take)
-    face_rig = load_face_rig(rig_folder)
+    face_rig = load_face_rig(rig_folder) if (rig_folder / "landmarks.json").is_file() else None
     T_gt_cal = world_alignment(cameras, gt.cameras)
     T_track = T_gt_cal @ T_from_pose6(np.nan_to_num(track.pose))  # (T, 4, 4) in the true world
     T_true = T_from_pose6(truth["pose"][frames])
     dR = np.einsum("tji,tjk->tik", T_true[:, :3, :3], T_track[:, :3, :3])
     rot = np.where(track.tracked, _angle_deg(dR), np.nan)
     trans = np.where(track.tracked, np.linalg.norm(T_track[:, :3, 3] - T_true[:, :3, 3], axis=1) * 1000, np.nan)
-    skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
     vertex = np.full(len(frames), np.nan)
     floor = np.full(len(frames), np.nan)
     b_true = np.full((len(frames), len(model.basis)), np.nan)
-    if len(face_rig.vertices) == len(model.x0):
+    if face_rig is not None and len(face_rig.vertices) == len(model.x0):  # else: pose errors only
+        skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
         flat = model.basis.reshape(len(model.basis), -1)
         for i, f in enumerate(frames):
             local = face_rig.deformed(truth["weights"][f])
