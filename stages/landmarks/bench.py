@@ -60,7 +60,8 @@ def landmarks_benchmarks() -> list[Result]:
                 {"name": f"landmarks.dlib_bare_ms_per_face.{preset}", "value": bare_ms, "unit": "ms",
                  "details": {"faces": len(images), "predictor": trained.kind}},
                 {"name": f"landmarks.predictor_ms_per_face.{preset}", "value": ours_ms, "unit": "ms",
-                 "target": 1.5 * bare_ms, "details": {"note": "Predictor.predict: the box conversion and the points to numpy"}},
+                 "target": f"<= {1.5 * bare_ms:.3g} (1.5 x dlib's bare call)",
+                 "details": {"note": "Predictor.predict: the box conversion and the points to numpy"}},
             ]
             for workers in (1, 2):
                 t0 = time.perf_counter()
@@ -69,7 +70,7 @@ def landmarks_benchmarks() -> list[Result]:
                 metrics = engine.store.manifest("landmarks", states[-1].key)["metrics"]
                 per_frame = 1000 * seconds / metrics["camera_frames"]
                 results.append({"name": f"landmarks.stage_ms_per_camera_frame.{preset}.workers{workers}", "value": per_frame,
-                                "unit": "ms", "target": 1.5 * bare_ms,
+                                "unit": "ms", "target": f"<= {1.5 * bare_ms:.3g} (1.5 x dlib's bare call)",
                                 "details": {"camera_frames": metrics["camera_frames"], "seconds": seconds,
                                             "in_chunk_ms_per_camera_frame": metrics["ms_per_camera_frame"],
                                             "nme_io": metrics.get("nme_io"),
