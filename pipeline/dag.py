@@ -8,6 +8,7 @@ import importlib.machinery
 import importlib.util
 import re
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -226,15 +227,23 @@ def _find_cycle(stages: dict[str, Stage], left: list[str]) -> list[str]:
         path.append(nxt)
 
 
+def check_param_names(doc: YamlDocument, loc: tuple, stage: Stage, names: Iterable[str]) -> None:
+    """A SpecError at the line of the first name the stage's params model does not have, listing those it has."""
+    assert stage.params_model is not None
+    fields = stage.params_model.model_fields
+    for key in names:
+        if key not in fields:
+            raise doc.error(loc + (key,), f"stage {stage.name!r} has no param {key!r} (params: {', '.join(fields)})")
+
+
 def resolve_params(stage: Stage, values: dict[str, Any], docs: list[tuple[YamlDocument, tuple, set[str]]]) -> dict[str, Any]:
     """Validate params against the stage's model; the full params (defaults filled in) as JSON values.
 
     docs: (document, location of the stage's params in it, the names it gives), the dataset spec first;
-    an unknown name or a bad value is a SpecError at the line of the document that gave it (the first
-    document where the value is no one's, e.g. a missing required param).
+    a bad value is a SpecError at the line of the document that gave it (the first document where the
+    value is no one's, e.g. a missing required param). Unknown names: check_param_names, first.
     """
     assert stage.params_model is not None
-    fields = stage.params_model.model_fields
     try:
         return stage.params_model.model_validate(values).model_dump(mode="json")
     except ValidationError as exc:
@@ -243,8 +252,7 @@ def resolve_params(stage: Stage, values: dict[str, Any], docs: list[tuple[YamlDo
         doc, base, _ = next((d for d in docs if loc and loc[0] in d[2]), docs[0])
         where = ".".join(str(p) for p in loc)
         name = f"param {stage.name}.{where}" if where else f"params of {stage.name}"
-        hint = f" (params: {', '.join(fields)})" if err["type"] == "extra_forbidden" else ""
-        raise doc.error(base + loc, f"{name}: {err['msg']}{hint}") from None
+        raise doc.error(base + loc, f"{name}: {err['msg']}") from None
 
 
 def load_dag(path: Path) -> Dag:
@@ -292,9 +300,6 @@ def load_dag(path: Path) -> Dag:
                 raise doc.error(loc + ("code", i), f"stage {name!r}: code module {extra!r} not found")
         if stage.spec.params_model is not None:
             stage.params_model = _load_params_model(doc, loc + ("params_model",), stage.spec.params_model)
-            fields = stage.params_model.model_fields
-            for key in stage.spec.params:
-                if key not in fields:
-                    raise doc.error(loc + ("params", key), f"stage {name!r} has no param {key!r} (params: {', '.join(fields)})")
+            check_param_names(doc, loc + ("params",), stage, stage.spec.params)
     dag.order = _topological_order(doc, stages)
     return dag

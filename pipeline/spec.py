@@ -8,7 +8,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .dag import Dag, Stage, load_dag, resolve_params
+from .dag import Dag, Stage, check_param_names, load_dag, resolve_params
 from .yamlfile import YamlDocument, load_yaml, validation_error
 
 DEFAULT_DAG = Path(__file__).resolve().parent.parent / "dag.yaml"
@@ -74,11 +74,7 @@ def _resolve_params(doc: YamlDocument, spec: DatasetSpec, dag: Dag) -> dict[str,
 def _typed_params(doc: YamlDocument, dag: Dag, stage: Stage, overrides: dict[str, Any]) -> dict[str, Any]:
     """dag.yaml's params with the dataset's overrides, through the stage's model; an error names the
     line of the value that fails, in the dataset spec or in dag.yaml."""
-    fields = stage.params_model.model_fields if stage.params_model else {}
-    for key in overrides:
-        if key not in fields:
-            raise doc.error(("params", stage.name, key),
-                            f"stage {stage.name!r} has no param {key!r} (params: {', '.join(fields)})")
+    check_param_names(doc, ("params", stage.name), stage, overrides)
     docs = [(doc, ("params", stage.name), set(overrides))]
     if dag.doc is not None:
         docs.append((dag.doc, ("stages", stage.name, "params"), set(stage.spec.params)))
