@@ -33,20 +33,18 @@ def run(ctx: StageContext) -> None:
         folder = ctx.inputs["capture"].file("landmarks")
     annotations = read_annotation_folder(folder) if folder.is_dir() else []
     ctx.metrics["annotated_faces"] = len(annotations)
-    if p.predictor == "pretrained" or not annotations or (p.predictor == "auto" and len(annotations) < p.min_faces):
+    too_few = len(annotations) < p.min_faces
+    if p.predictor == "actor" and too_few:
+        raise UserError(f"{folder}: {len(annotations)} annotated faces, fewer than min_faces = {p.min_faces}: too few "
+                        "to train an actor predictor; annotate frames (iBUG .pts beside each image, or dlib XML) there")
+    if p.predictor == "pretrained" or too_few:
         reason = ("the params ask for it" if p.predictor == "pretrained" else
                   f"no landmark annotations in {folder}" if not annotations else
                   f"{len(annotations)} annotated faces in {folder}, fewer than min_faces = {p.min_faces}")
-        if p.predictor == "actor":
-            raise UserError(f"landmark_predictor: predictor 'actor' but {reason}: annotate frames (iBUG .pts beside "
-                            "each image, or dlib XML) in the recording's landmarks/ folder")
         TrainedPredictor.pretrained(reason).save(ctx.out_dir)
         ctx.metrics["actor_predictor"] = 0
         ctx.report.text(f"The pretrained model is used: {reason}.", title="predictor")
         return
-    if len(annotations) < p.min_faces:
-        raise UserError(f"{folder}: {len(annotations)} annotated faces, fewer than min_faces = {p.min_faces}: "
-                        "too few to train an actor predictor")
     progress = ctx.progress.start(len(annotations), "load annotated frames")
     images = []
     for a in annotations:
