@@ -120,6 +120,14 @@ class ChunkResult:
     metrics: dict[str, Any]
 
 
+def chunks_by_group(chunks: list[ChunkResult]) -> dict[str, list[ChunkResult]]:
+    """A stage's chunks by their items' group (a take), each group's in item order (ids sort as they run)."""
+    groups: dict[str, list[ChunkResult]] = {}
+    for chunk in sorted(chunks, key=lambda c: c.items[0].id):
+        groups.setdefault(chunk.items[0].group, []).append(chunk)
+    return groups
+
+
 @dataclass
 class StageContext:
     stage: str

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.camera import Camera
-from pipeline.context import ChunkResult
+from pipeline.context import ChunkResult, chunks_by_group
 
 from .artifact import ARRAYS, concatenate
 from .ert import Predictor, nme_io
@@ -47,16 +47,10 @@ def read_chunk(path: Path) -> tuple[FrameLandmarks, dict[str, np.ndarray]]:
 
 def chunk_arrays(chunks: list[ChunkResult]) -> dict[str, tuple[FrameLandmarks, dict[str, np.ndarray]]]:
     """Each take's chunks joined in frame order: its landmarks and its extra (ground-truth) arrays."""
-    parts: dict[str, list[tuple[int, FrameLandmarks, dict]]] = {}
-    for chunk in chunks:
-        take, first = chunk.items[0].group, int(chunk.items[0].id.rsplit("/", 1)[1])
-        result, extras = read_chunk(chunk.path / take / f"{first:06d}.npz")
-        parts.setdefault(take, []).append((first, result, extras))
     out = {}
-    for take, runs in parts.items():
-        runs.sort(key=lambda r: r[0])
-        extras = {n: np.concatenate([r[2][n] for r in runs]) for n in runs[0][2]}
-        out[take] = (concatenate([r[1] for r in runs]), extras)
+    for take, group in chunks_by_group(chunks).items():
+        runs = [read_chunk(c.path / take / f"{c.items[0].id.rsplit('/', 1)[1]}.npz") for c in group]
+        out[take] = (concatenate([r for r, _ in runs]), {n: np.concatenate([e[n] for _, e in runs]) for n in runs[0][1]})
     return out
 
 

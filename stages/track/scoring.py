@@ -9,6 +9,7 @@ avoid (the true deformation minus its projection onto B), the best any tracker c
 
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ import numpy as np
 from calibration.camera import Camera
 from calibration.poses import T_from_pose6, transform_points
 from calibration.rig import world_alignment
-from pipeline.context import ChunkResult
+from pipeline.context import ChunkResult, chunks_by_group
 from stages.facemodel.model import FaceModel
 from stages.facemodel.posing import deformed
 from stages.ground_truth import GroundTruth
@@ -28,12 +29,20 @@ def _angle_deg(R: np.ndarray) -> np.ndarray:
     return np.degrees(np.arccos(np.clip((np.trace(R, axis1=-2, axis2=-1) - 1) / 2, -1, 1)))
 
 
+@lru_cache(maxsize=2)
+def _face_rig(folder: Path):
+    """The face rig the truth was rendered with, loaded once per process (some 1.2 s of OBJ parsing)."""
+    from stages.capture.face_rig import load_face_rig
+
+    return load_face_rig(folder) if (folder / "landmarks.json").is_file() else None
+
+
 def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray, cameras: list[Camera],
                 model: FaceModel, track: TakeTrack) -> dict[str, np.ndarray]:
-    from stages.capture.face_rig import PART_SKIN, load_face_rig
+    from stages.capture.face_rig import PART_SKIN
 
     truth = gt.take(take)
-    face_rig = load_face_rig(rig_folder) if (rig_folder / "landmarks.json").is_file() else None
+    face_rig = _face_rig(rig_folder)
     T_gt_cal = world_alignment(cameras, gt.cameras)
     T_track = T_gt_cal @ T_from_pose6(np.nan_to_num(track.pose))  # (T, 4, 4) in the true world
     T_true = T_from_pose6(truth["pose"][frames])
@@ -60,18 +69,16 @@ def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray
 
 
 def join_chunks(chunks: list[ChunkResult]) -> dict[str, tuple[TakeTrack, dict[str, np.ndarray]]]:
-    parts: dict[str, list[tuple[int, TakeTrack, dict]]] = {}
-    for chunk in chunks:
-        take, first = chunk.items[0].group, int(chunk.items[0].id.rsplit("/", 1)[1])
-        folder = chunk.path / take
-        with np.load(folder / f"{first:06d}.truth.npz") as data:
-            extras = {k: data[k] for k in data.files}
-        parts.setdefault(take, []).append((first, TakeTrack.load(folder / f"{first:06d}.npz"), extras))
+    """Each take's chunks joined in frame order: its track and its ground-truth arrays."""
     out = {}
-    for take, runs in parts.items():
-        runs.sort(key=lambda r: r[0])
-        out[take] = (TakeTrack.concatenate([r[1] for r in runs]),
-                     {k: np.concatenate([r[2][k] for r in runs]) for k in runs[0][2]})
+    for take, group in chunks_by_group(chunks).items():
+        tracks, extras = [], []
+        for chunk in group:
+            folder, first = chunk.path / take, chunk.items[0].id.rsplit("/", 1)[1]
+            tracks.append(TakeTrack.load(folder / f"{first}.npz"))
+            with np.load(folder / f"{first}.truth.npz") as data:
+                extras.append({k: data[k] for k in data.files})
+        out[take] = (TakeTrack.concatenate(tracks), {k: np.concatenate([e[k] for e in extras]) for k in extras[0]})
     return out
 
 
