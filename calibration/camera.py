@@ -73,16 +73,11 @@ class Camera:
         J_cam = self._jacobian_camera(cam)
         return px, J_cam @ self.R
 
-    def _jacobian_camera(self, cam: np.ndarray, eps: float = 1e-7) -> np.ndarray:
-        """d(pixel)/d(camera-frame point), by central differences of the full distortion model."""
-        J = np.zeros((len(cam), 2, 3))
-        for k in range(3):
-            d = np.zeros(3)
-            d[k] = eps
-            hi = cv2.projectPoints((cam + d).reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)[0].reshape(-1, 2)
-            lo = cv2.projectPoints((cam - d).reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)[0].reshape(-1, 2)
-            J[:, :, k] = (hi - lo) / (2 * eps)
-        return J
+    def _jacobian_camera(self, cam: np.ndarray) -> np.ndarray:
+        """d(pixel)/d(camera-frame point), exact: with a zero pose, projectPoints' derivative with respect to
+        its translation is the derivative with respect to the point."""
+        _, J = cv2.projectPoints(cam.reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)
+        return J[:, 3:6].reshape(len(cam), 2, 3)
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) to unit viewing rays in the camera frame (N, 3)."""

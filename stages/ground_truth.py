@@ -22,7 +22,8 @@ class GroundTruth:
         return {c["id"]: Camera.from_json(c) for c in data["cameras"]}
 
     def take(self, name: str) -> dict[str, np.ndarray]:
-        """weights (T, controls), pose (T, 6), landmarks3d (T, 68, 3), landmarks2d (T, cameras, 68, 2), labels (T,).
+        """weights (T, controls), pose (T, 6), landmarks3d (T, 68, 3), landmarks2d (T, cameras, 68, 2), labels (T,),
+        eyes (T, 3): lid closure in [0, 1] and gaze x, y in metres (the painted eyes; a supplied rig's do not move).
 
         `pose` is the head's pose6 per frame: `T_from_pose6(pose[f])` is T_world_face, which takes the face
         rig's deformed vertices into the world (landmarks3d)."""

@@ -51,25 +51,34 @@ def test_ground_truth_landmarks_fall_on_the_rendered_features(tiny):
     art = tiny.artifact("capture")
     gt = ground_truth(art)
     session = Session.load(art)
-    checked = 0
+    checked = shut = 0
     for take, n in session.takes.items():
-        lm = gt.take(take)["landmarks2d"]
-        for f in (0, n // 2, n - 1):
+        truth = gt.take(take)
+        lm, eyes = truth["landmarks2d"], truth["eyes"]
+        closed = np.flatnonzero(eyes[:, 0] >= 0.99)
+        for f in sorted({0, n // 2, n - 1, *closed[:1].tolist()}):
             for ci, cam in enumerate(session.cameras):
                 img = cv2.imread(str(art / "frames" / take / cam / f"{f:06d}.png")).astype(float)[..., ::-1]
                 pts = lm[f, ci]
                 upper = _sample(img, (pts[51] + pts[62]) / 2)
                 lower = _sample(img, (pts[57] + pts[66]) / 2)
                 cheek = _sample(img, (pts[3] + pts[31]) / 2)
-                centre = pts[[37, 38, 40, 41]].mean(0)
-                iris = img[int(round(centre[1])), int(round(centre[0]))]
-                sclera = _sample(img, 0.6 * pts[36] + 0.4 * pts[39])
                 for lip in (upper, lower):
                     assert lip[0] / lip[1] > 1.6, (take, f, cam, lip)  # red lips
                 assert cheek[0] / cheek[1] < 1.5, (take, f, cam, cheek)  # skin
-                assert iris.mean() < 0.75 * sclera.mean(), (take, f, cam, iris, sclera)  # iris and pupil
+                # inside the eye's outline: a dark iris and a white sclera when open, the lid's even skin when shut
+                mask = np.zeros(img.shape[:2], np.uint8)
+                cv2.fillPoly(mask, [np.round(pts[36:42]).astype(np.int32)], 1)
+                inside = cv2.erode(mask, np.ones((3, 3), np.uint8)) > 0
+                brightness = cv2.blur(img.mean(-1), (3, 3))[inside]
+                if eyes[f, 0] == 0:
+                    assert brightness.min() < 0.5 * brightness.max(), (take, f, cam)
+                elif eyes[f, 0] >= 0.99:
+                    assert brightness.max() < 1.3 * cheek.mean() and brightness.min() > 0.5 * cheek.mean(), (take, f, cam)
+                    shut += 1
                 checked += 1
-    assert checked == 6 * 3 * len(session.takes)
+    assert shut >= len(session.cameras)  # the recording blinks
+    assert checked >= 6 * 3 * len(session.takes)
 
 
 def test_capture_report_shows_the_recording(tiny):

@@ -50,6 +50,7 @@ class FaceRig:
     parts: np.ndarray | None = None  # (N,) int part id
     name: str = "rig"
     meta: dict = field(default_factory=dict)
+    eyes: EyePainter | None = None  # repaints painted eyes per frame (the procedural head; None: static albedo)
 
     def deformed(self, weights: dict[str, float] | np.ndarray) -> np.ndarray:
         """Neutral plus the weighted sum of targets (weights by name, or an array in `targets` order)."""
@@ -193,7 +194,8 @@ def procedural_head(cols: int = 140, rows_below: int = 44, rows_above: int = 56,
     landmarks = _procedural_landmarks(painted, parts, lower_lip, upper_lip_line, mouth_row, cols)
     albedo = paint_albedo(texture_size, phi, seed)
     return FaceRig(vertices=verts, faces=faces, uvs=uvs, targets=targets, landmarks=landmarks, albedo=albedo,
-               parts=parts, name="procedural-head", meta={"mouth_row": int(mouth_row), "cols": cols})
+                   parts=parts, name="procedural-head", meta={"mouth_row": int(mouth_row), "cols": cols},
+                   eyes=EyePainter(texture_size, phi, seed))
 
 
 def _procedural_targets(v: np.ndarray, parts: np.ndarray, lower_lip: np.ndarray, mouth_line: np.ndarray) -> dict[str, np.ndarray]:
@@ -304,14 +306,78 @@ def _procedural_landmarks(v, parts, lower_lip, upper_line, mouth_row, cols) -> n
     return np.concatenate([ids, inner]).astype(np.int64)
 
 
-def paint_albedo(size: int, phi: np.ndarray, seed: int) -> np.ndarray:
-    """The actor's skin, hair, brows, eyes, lips and the mouth interior, painted in UV space."""
-    rng = np.random.default_rng(seed)
-    u, v = np.meshgrid((np.arange(size) + 0.5) / size, 1 - (np.arange(size) + 0.5) / size)
+def _albedo_coordinates(size: int, phi: np.ndarray, rows: slice = slice(None), cols: slice = slice(None)):
+    """The undisplaced ellipsoid point (x, y, z) painted at each texel of the albedo (rows, cols), and u, v."""
+    u, v = np.meshgrid((np.arange(size)[cols] + 0.5) / size, 1 - (np.arange(size)[rows] + 0.5) / size)
     th = u * 2 * np.pi - np.pi  # the head's u is linear in azimuth
     ph = phi[0] + (v - 0.125) / 0.875 * (phi[-1] - phi[0])
     base, _ = _ellipsoid(th, ph, np.zeros(3), RADII)
-    x, y, z = base[..., 0], base[..., 1], base[..., 2]
+    return base[..., 0], base[..., 1], base[..., 2], u, v, th
+
+
+EYE_HALF_AXES = (0.013, 0.006)  # the eye opening's half width and height (m)
+
+
+def _paint_eyes(img: np.ndarray, x: np.ndarray, y: np.ndarray, front: np.ndarray, closure: float,
+                gaze: tuple[float, float]) -> None:
+    """Eye whites, iris and pupil (shifted by gaze), the lid line and, as closure grows, the upper lid
+    coming down over the opening (closure 1: shut). img is float RGB, changed in place."""
+    ax, ay = EYE_HALF_AXES
+    for cx, cy in EYE_CENTRES:
+        r = ((x - cx) / ax) ** 2 + ((y - cy) / ay) ** 2
+        opening = front & (r < 1.0)
+        lid = front & (r < 1.35) & (r >= 1.0)
+        skin = img[opening].copy()
+        img[opening] = [0.93, 0.91, 0.89]
+        img[lid] = [0.30, 0.18, 0.15]
+        gx, gy = cx + gaze[0], cy + gaze[1]
+        iris_r2 = (x - gx) ** 2 + (y - gy) ** 2
+        img[opening & (iris_r2 < 0.0055**2)] = [0.33, 0.22, 0.13]
+        img[opening & (iris_r2 < 0.0024**2)] = [0.03, 0.03, 0.03]
+        upper_shadow = front & (r >= 1.35) & (r < 3.0) & (y > cy)
+        img[upper_shadow] *= 0.85
+        if closure > 0:
+            # the lid's edge sits at height 1 - 2 closure of the opening (1: the top, -1: the bottom)
+            edge = 1 - 2 * closure
+            yn = (y - cy) / ay
+            covered = opening & (yn > edge)
+            img[covered] = (skin * 0.82)[covered[opening]]
+            img[opening & (yn > edge - 0.3) & (yn <= edge + 0.05)] = [0.22, 0.13, 0.10]  # the lashes
+
+
+def paint_albedo(size: int, phi: np.ndarray, seed: int) -> np.ndarray:
+    """The actor's skin, hair, brows, eyes (open, looking ahead), lips and the mouth interior, painted in UV space."""
+    img, x, y, front = _paint_skin(size, phi, seed)
+    _paint_eyes(img, x, y, front, 0.0, (0.0, 0.0))
+    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+class EyePainter:
+    """Repaints the eye region of the procedural head's albedo for a lid closure and a gaze, frame by frame."""
+
+    def __init__(self, size: int, phi: np.ndarray, seed: int):
+        img, x, y, front = _paint_skin(size, phi, seed)
+        ax, ay = EYE_HALF_AXES
+        near = np.zeros_like(front)
+        for cx, cy in EYE_CENTRES:
+            near |= front & (((x - cx) / ax) ** 2 + ((y - cy) / ay) ** 2 < 3.2)
+        rows, cols = np.nonzero(near)
+        self.rows = slice(rows.min(), rows.max() + 1)
+        self.cols = slice(cols.min(), cols.max() + 1)
+        self.skin = img[self.rows, self.cols]
+        self.x, self.y, self.front = x[self.rows, self.cols], y[self.rows, self.cols], front[self.rows, self.cols]
+
+    def paint(self, albedo: np.ndarray, closure: float, gaze: tuple[float, float]) -> None:
+        """Paint the eyes into albedo (uint8 RGB, the procedural head's), in place."""
+        crop = self.skin.copy()
+        _paint_eyes(crop, self.x, self.y, self.front, closure, gaze)
+        albedo[self.rows, self.cols] = (np.clip(crop, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def _paint_skin(size: int, phi: np.ndarray, seed: int):
+    """Everything but the eyes: float RGB (size, size, 3), and the painted point's x, y and front mask."""
+    rng = np.random.default_rng(seed)
+    x, y, z, u, v, th = _albedo_coordinates(size, phi)
     front = z > 0
     img = np.empty((size, size, 3))
     noise = _smooth_noise(rng, size, 24) * 0.05 + _smooth_noise(rng, size, 96) * 0.025
@@ -325,16 +391,6 @@ def paint_albedo(size: int, phi: np.ndarray, seed: int) -> np.ndarray:
         arc = 0.038 + 0.006 * (1 - ((bx - 0.032) / 0.022) ** 2)
         brow = front & (np.abs(bx - 0.032) < 0.021) & (np.abs(y - arc) < 0.0032 * (1 - 0.5 * ((bx - 0.032) / 0.021) ** 2))
         img[brow] = [0.20, 0.13, 0.09]
-    for cx, cy in EYE_CENTRES:
-        r = ((x - cx) / 0.013) ** 2 + ((y - cy) / 0.006) ** 2
-        lid = front & (r < 1.35) & (r >= 1.0)
-        img[front & (r < 1.0)] = [0.93, 0.91, 0.89]
-        img[lid] = [0.30, 0.18, 0.15]
-        iris = front & (((x - cx) ** 2 + (y - cy) ** 2) < 0.0055**2) & (r < 1.0)
-        img[iris] = [0.33, 0.22, 0.13]
-        img[front & (((x - cx) ** 2 + (y - cy) ** 2) < 0.0024**2)] = [0.03, 0.03, 0.03]
-        upper_shadow = front & (r >= 1.35) & (r < 3.0) & (y > cy)
-        img[upper_shadow] *= 0.85
     for sign in (-1, 1):
         nostril = front & ((((x - sign * 0.0065) / 0.0035) ** 2 + ((y + 0.0205) / 0.0018) ** 2) < 1)
         img[nostril] = [0.25, 0.12, 0.10]
@@ -350,7 +406,7 @@ def paint_albedo(size: int, phi: np.ndarray, seed: int) -> np.ndarray:
     img[strip & (u >= 0.25) & (u < 0.5)] = [0.92, 0.90, 0.82]
     img[strip & (u >= 0.5) & (u < 0.75)] = [0.70, 0.28, 0.30]
     img[strip & (u >= 0.75)] = skin
-    return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    return img, x, y, front
 
 
 def _smooth_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:

@@ -3,7 +3,9 @@
 Words become DISC phonemes (a small hand-written lexicon), phonemes become visemes (the label table),
 and visemes become face rig controls blended with Cohen-Massaro dominance functions, so each viseme's
 shape depends on its neighbours (coarticulation). Each sequence gets its own style (articulation
-strength, speed, smile with or without teeth), timings jitter, and the head moves slightly.
+strength, speed, smile with or without teeth), timings jitter, and the head moves slightly. The eyes
+blink every few seconds and the gaze jumps between fixations (`eye_motion`); the synthetic actor's eyes
+are painted, so only the texture can show them.
 """
 
 from __future__ import annotations
@@ -83,6 +85,8 @@ class ScriptSpec(BaseModel):
     rest_frames: tuple[int, int] = (4, 8)
     head_motion_deg: float = 3.0
     head_motion_m: float = 0.004
+    blink_interval_s: tuple[float, float] = (1.5, 4.0)
+    fixation_s: tuple[float, float] = (0.5, 1.6)
 
 
 @dataclass
@@ -101,6 +105,7 @@ class Take:
     pose: np.ndarray  # (T, 6) pose6 of the face frame in the world: translation (m), axis-angle (rad)
     segments: list[Segment] = field(default_factory=list)
     sequences: list[dict] = field(default_factory=list)
+    eyes: np.ndarray | None = None  # (T, 3): lid closure in [0, 1], gaze x and y (m, in the face plane)
 
     @property
     def frames(self) -> int:
@@ -192,8 +197,37 @@ def _expression_take(name: str, expressions: list[str], spec: ScriptSpec, rng: n
     return Take(name, weights, _head_motion(cursor, spec.fps, spec, rng), segments, sequences)
 
 
-def build_script(spec: ScriptSpec, table: LabelTable, rng: np.random.Generator) -> list[Take]:
-    """Speech takes cycle through the lexicon so every word is spoken; then the expression takes."""
+# A blink's lid closure, frame by frame at 25 fps (closing fast, opening slower), and the gaze range.
+BLINK_PROFILE = np.array([0.45, 1.0, 1.0, 0.7, 0.4, 0.15])
+GAZE_RANGE_M = (0.0035, 0.0015)
+
+
+def eye_motion(frames: int, fps: float, spec: ScriptSpec, rng: np.random.Generator) -> np.ndarray:
+    """(frames, 3): lid closure (blinks at random intervals) and gaze x, y (fixations joined by 2-frame saccades)."""
+    eyes = np.zeros((frames, 3))
+    profile = np.interp(np.arange(0, len(BLINK_PROFILE), 25.0 / fps), np.arange(len(BLINK_PROFILE)), BLINK_PROFILE)
+    t = rng.uniform(0.2, spec.blink_interval_s[1]) * fps
+    while t < frames:
+        start = int(t)
+        span = min(len(profile), frames - start)
+        eyes[start:start + span, 0] = profile[:span]
+        t += rng.uniform(*spec.blink_interval_s) * fps
+    t, gaze = 0, np.zeros(2)
+    while t < frames:
+        nxt = rng.uniform(-1, 1, 2) * GAZE_RANGE_M
+        ramp = np.linspace(0, 1, 3)[1:, None]
+        end = min(frames, t + int(rng.uniform(*spec.fixation_s) * fps))
+        steps = gaze + ramp * (nxt - gaze)
+        eyes[t:end, 1:] = nxt
+        eyes[t:min(end, t + 2), 1:] = steps[:min(end, t + 2) - t]
+        gaze, t = nxt, end
+    return eyes
+
+
+def build_script(spec: ScriptSpec, table: LabelTable, rng: np.random.Generator,
+                 eye_rng: np.random.Generator | None = None) -> list[Take]:
+    """Speech takes cycle through the lexicon so every word is spoken; then the expression takes. The eyes
+    draw from their own generator (eye_rng), so adding them changed nothing else of a seeded recording."""
     vocabulary = list(LEXICON)
     order = list(rng.permutation(len(vocabulary)))
     takes = []
@@ -202,6 +236,9 @@ def build_script(spec: ScriptSpec, table: LabelTable, rng: np.random.Generator) 
         takes.append(_speech_take(f"speech{i + 1:02d}", words, spec, table, rng))
     for j, expressions in enumerate(spec.expression_takes):
         takes.append(_expression_take(f"expressions{j + 1:02d}", expressions, spec, rng))
+    eye_rng = eye_rng if eye_rng is not None else np.random.default_rng(0)
+    for take in takes:
+        take.eyes = eye_motion(take.frames, spec.fps, spec, eye_rng)
     return takes
 
 

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera
+from stages.mesh_geometry import vertex_normals
 
 VERTEX_SHADER = """
 #version 330
@@ -73,15 +74,6 @@ def projection_from_K(K: np.ndarray, width: int, height: int, near: float = 0.05
         [0, 0, (far + near) / (far - near), -2 * far * near / (far - near)],
         [0, 0, 1, 0],
     ])
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(normals, faces[:, k], fn)
-    return normals / (np.linalg.norm(normals, axis=1, keepdims=True) + 1e-20)
 
 
 @dataclass
@@ -149,6 +141,11 @@ class Mesh:
         self.texture = ctx.texture((tex.shape[1], tex.shape[0]), 3, tex.tobytes())
         self.texture.build_mipmaps()
         self.texture.anisotropy = anisotropy
+
+    def set_texture(self, texture_rgb: np.ndarray) -> None:
+        """Replace the texture (same size): the painted eyes change frame by frame."""
+        self.texture.write(np.ascontiguousarray(np.flipud(texture_rgb)).tobytes())
+        self.texture.build_mipmaps()
 
     def update(self, vertices: np.ndarray) -> None:
         normals = vertex_normals(vertices, self.faces)

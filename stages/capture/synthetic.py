@@ -174,9 +174,10 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
         face_rig = procedural_head(texture_size=spec.texture_size, seed=seed)
     cameras = make_camera_rig(spec.studio, rng)
     board = parse_board(spec.board)
-    takes = build_script(spec.script, table, rng)
+    takes = build_script(spec.script, table, rng, np.random.default_rng([seed, 1]))
     renderer = Renderer(supersample=spec.supersample)
     head = renderer.mesh(face_rig.faces, face_rig.uvs, face_rig.albedo, Material(), len(face_rig.vertices))
+    albedo = face_rig.albedo.copy()
     gt = out / "ground_truth"
     gt.mkdir(parents=True)
     (gt / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in cameras]}, indent=1))
@@ -199,6 +200,9 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
             world = head_world(face_rig, take.weights[f], take.pose[f])
             lm3d[f] = world[face_rig.landmarks]
             head.update(world)
+            if face_rig.eyes is not None:
+                face_rig.eyes.paint(albedo, take.eyes[f, 0], tuple(take.eyes[f, 1:]))
+                head.set_texture(albedo)
             for ci, cam in enumerate(cameras):
                 ideal = renderer.render(cam, [head], BACKGROUND)
                 noise_rng = np.random.default_rng([seed, ci, f, len(take.name)])
@@ -209,7 +213,7 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
         lm2d = np.stack([cam.project(lm3d.reshape(-1, 3)).reshape(take.frames, 68, 2) for cam in cameras], axis=1)
         labels, sequences = frame_labels(take, table)
         np.savez(gt / f"{take.name}.npz", weights=take.weights, pose=take.pose, landmarks3d=lm3d,
-                 landmarks2d=lm2d, labels=labels)
+                 landmarks2d=lm2d, labels=labels, eyes=take.eyes)
         (gt / f"{take.name}.labels.json").write_text(json.dumps({
             "controls": list(CONTROLS), "cameras": [c.id for c in cameras], "labels": table.labels,
             "frame_labels": labels.tolist(), "frame_sequences": sequences, "sequences": take.sequences,
