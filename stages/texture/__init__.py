@@ -1,0 +1,1 @@
+"""texture: dynamic textures by alpha-expansion (the paper's Eq. 5)."""
