@@ -4,7 +4,8 @@
 # for what imports cannot show: the code digest already follows every project module the stage imports).
 sources:
   label_table: datasets/visemes.yaml
-benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench, stages.landmarks.bench]
+benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench, stages.landmarks.bench, stages.track.bench,
+             stages.texture.bench]
 commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli, stages.landmarks.cli]
 stages:
   capture:
@@ -98,9 +99,9 @@ stages:
   track:
     run: stages.track:run
     description: >-
-      Head pose (pose6) and the 15 PCA weights of every frame: Levenberg-Marquardt on the landmark term of
-      Eq. 4 (confidence-weighted, Huber) with an L2 prior on b, each chunk registered afresh from the
-      triangulated landmarks and warm-started frame to frame.
+      Head pose (pose6) and the 15 PCA weights of every frame: Levenberg-Marquardt on Eq. 4, the landmark term
+      (confidence-weighted, Huber), E_img (multi-view photometric consistency with per-camera gain, depth-tested
+      visibility) and an L2 prior on b; each chunk registered afresh from the triangulated landmarks.
     inputs: [capture, calibrate, facemodel, landmarks]
     select:
       capture: [session.json, "frames/**", "ground_truth/**", "rig/**"]
@@ -117,3 +118,20 @@ stages:
       - {check: "trans_err_mm < 1.0", severity: warn, optional: true}
       - {check: "vertex_rmse_mm < 1.5", severity: warn, optional: true}
       - {check: "blend_rmse < 0.15", severity: warn, optional: true}
+  texture:
+    run: stages.texture:run
+    description: >-
+      Dynamic textures (Eq. 5): a source camera per triangle per frame by alpha-expansion on PyMaxflow (projected-area
+      data term, depth-tested visibility, colour-difference seams, a temporal term against flicker), in windows of
+      frames; texrecon's seam levelling; one UV texture per frame (PNG, or OpenEXR); a held-out camera's PSNR.
+    inputs: [capture, calibrate, facemodel, track]
+    select:
+      capture: [session.json, "frames/**", "ground_truth/**"]
+      calibrate: [cameras.json]
+      facemodel: [model.npz]
+    fan_out: {item: take, chunk_size: 1, over: [capture, track]}
+    params_model: stages.texture.params:TextureParams
+    checks:
+      - {check: "frames > 0", severity: error}
+      - {check: "label_change_frac < 0.02", severity: warn}
+      - {check: "heldout_psnr_db >= 28", severity: warn, optional: true}

@@ -100,9 +100,9 @@ def test_tiny_preset_track_end_to_end(tiny):
     print("tiny track:", m)
     assert m["tracked_frac"] == 1.0 and m["converged_frac"] > 0.95
     assert m["landmark_rmse_px"] < 2.5
-    # landmarks-only on the tiny preset (12 training faces, six cameras in one ring); the issue's targets
-    # are for the demo with the photometric term, which this tracker does not have yet
-    assert m["rot_err_deg"] < 2.5 and m["trans_err_mm"] < 5.0 and m["vertex_rmse_mm"] < 10.0
+    # the tiny preset's landmarks are coarse (12 training faces, six cameras in one ring: about 1.8 px);
+    # measured 1.0 deg, 1.25 mm, 2.2 mm (the issue's targets are for the demo)
+    assert m["rot_err_deg"] < 2.0 and m["trans_err_mm"] < 2.5 and m["vertex_rmse_mm"] < 3.5
     assert m["basis_floor_mm"] < 0.1  # the procedural rig's 16 targets are nearly spanned by 15 components
     art = TrackArtifact.load(tiny.artifact("track"))
     session = json.loads((tiny.artifact("capture") / "session.json").read_text())
@@ -110,3 +110,95 @@ def test_tiny_preset_track_end_to_end(tiny):
     take = art.take("speech01")
     assert take.pose.shape == (session["takes"]["speech01"], 6) and take.b.shape == (session["takes"]["speech01"], 15)
     assert take.tracked.all() and not take.interpolated.any()
+
+
+def _smooth_image(rng: np.random.Generator, width: int = 640, height: int = 480) -> np.ndarray:
+    import cv2
+
+    coarse = rng.uniform(0, 255, (height // 16, width // 16)).astype(np.float32)
+    return np.clip(cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
+
+
+def test_photometric_jacobian_matches_finite_differences(model):
+    from stages.track.photometric import PhotometricTerm
+
+    x0, basis, _, spread = model
+    rng = np.random.default_rng(5)
+    cameras = _cameras(4)
+    samples = np.arange(0, 200, 2)
+    term = PhotometricTerm(cameras, [_smooth_image(rng) for _ in cameras], samples, 1.0, 0.02, 2.0)
+    term.set_blur(4.0)
+    term.visible = np.ones((len(cameras), len(samples)))
+    pose, b = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.05]), spread * rng.normal(size=15)
+    world, J_world = posed_mesh(x0, basis, pose, b, samples, jacobian=True)
+    term.set_reference(world)
+    r, J, _ = term.residuals(world, J_world)
+    eps = 1e-6
+    for k in (0, 2, 4, 6, 12, 20):
+        step = np.zeros(21)
+        step[k] = eps
+        hi = term.residuals(posed_mesh(x0, basis, perturbed(pose, step), b + step[6:], samples), None)[0]
+        lo = term.residuals(posed_mesh(x0, basis, perturbed(pose, -step), b - step[6:], samples), None)[0]
+        numeric = (hi - lo)[:, 0] / (2 * eps)
+        # the Jacobian uses the Sobel gradient of the blurred image, the residual its bilinear interpolant:
+        # on a smooth image they agree to a few per cent (a wrong chain rule or scale would be off by far more)
+        assert np.median(np.abs(numeric - J[:, 0, k])) < 0.05 * np.median(np.abs(J[:, 0, k])), k
+
+
+def test_visibility_hides_what_lies_behind_and_what_faces_away():
+    from stages.visibility import camera_view
+
+    camera = _cameras(1)[0]
+    # two parallel square grids facing the camera, 5 cm apart; the front one covers the middle of the back one
+    n = 60
+    u, v = np.meshgrid(np.linspace(-0.1, 0.1, n), np.linspace(-0.1, 0.1, n))
+    axis = camera.centre / np.linalg.norm(camera.centre)
+    side = np.cross(axis, [0, 1, 0])
+    side /= np.linalg.norm(side)
+    up = np.cross(side, axis)
+    grid = (u.ravel()[:, None] * side + v.ravel()[:, None] * up)
+    quads = np.arange(n * n).reshape(n, n)
+    a, b_, c, d = quads[:-1, :-1].ravel(), quads[:-1, 1:].ravel(), quads[1:, 1:].ravel(), quads[1:, :-1].ravel()
+    faces = np.concatenate([np.stack([a, b_, c], 1), np.stack([a, c, d], 1)])
+    back, front = grid - 0.05 * axis, 0.5 * grid
+    vertices = np.concatenate([back, front])
+    all_faces = np.concatenate([faces, faces + n * n])
+    normals = np.tile(axis, (len(vertices), 1))
+    view = camera_view(camera, vertices, all_faces, vertices, normals)
+    behind = np.linalg.norm(u.ravel()[:, None] * [1, 0] + v.ravel()[:, None] * [0, 1], axis=1) < 0.03
+    assert view.visible[n * n:].all()  # the front grid
+    assert not view.visible[:n * n][behind].any()  # the back grid behind the front one
+    assert view.visible[:n * n][np.maximum(np.abs(u), np.abs(v)).ravel() > 0.08].mean() > 0.95  # its rim
+    away = camera_view(camera, vertices, all_faces, vertices, -normals)
+    assert not away.visible.any()
+
+
+def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
+    """The tiny preset's tracked chunk (objective full, the default) against a landmarks-only solve of the
+    same frames from the same landmarks: E_img must lower the vertex error."""
+    from calibration.exports import read_cameras_json
+    from stages.capture.session import Session
+    from stages.facemodel.model import FaceModel
+    from stages.ground_truth import ground_truth
+    from stages.landmarks.artifact import LandmarksArtifact
+    from stages.track.artifact import TrackArtifact
+    from stages.track.scoring import score_chunk
+    from stages.track.solve import track_frames
+
+    capture = tiny.artifact("capture")
+    session = Session.load(capture)
+    cameras = read_cameras_json(tiny.artifact("calibrate") / "cameras.json", session.cameras)
+    model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
+    spread = model.singular_values[:15] / np.sqrt(len(model.target_names))
+    take, frames = "speech01", np.arange(16, 32)
+    lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
+    gt = ground_truth(capture)
+    landmarks_only = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames],
+                                  lm.confidence[frames], lm.points3d[frames], 1.0, 3.0, 20, 1e-7, 20, 3)
+    full = TrackArtifact.load(tiny.artifact("track")).take(take)
+    errors = {}
+    for name, track in (("landmarks", landmarks_only), ("full", full.slice(frames))):
+        scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
+        errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
+    print("tiny vertex_rmse_mm, frames 16-31:", errors)
+    assert errors["full"] < 0.9 * errors["landmarks"]

@@ -2,12 +2,15 @@
 
 A fan-out over the frames of each take, like landmarks; each chunk registers its first frame afresh
 (rigid fit to the triangulated landmarks) and warm-starts the rest, so chunks are cached and computed
-in any order. The objective is the landmark and prior terms of the paper's Eq. 4 (solve.py). run()
+in any order. The objective is the paper's Eq. 4 (solve.py): landmarks, prior and, by default, E_img
+as multi-view photometric consistency (photometric.py). run()
 joins the chunks per take (artifact.py, read by TrackArtifact), records the metrics, draws the report.
 With a synthetic recording's ground truth, each chunk also scores pose, mesh and weights (scoring.py).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 from pipeline.context import Item, StageContext
 
@@ -30,8 +33,9 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from stages.landmarks.artifact import LandmarksArtifact
 
     from .params import TrackParams
+    from .photometric import sample_vertices
     from .scoring import score_chunk
-    from .solve import track_frames
+    from .solve import ImageTerm, track_frames
 
     p = TrackParams.model_validate(ctx.params)
     capture = ctx.inputs["capture"]
@@ -42,9 +46,15 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     take = chunk[0].group
     frames = np.array([int(i.id.rsplit("/", 1)[1]) for i in chunk])
     lm = LandmarksArtifact.load(ctx.inputs["landmarks"].path).take(take)
+    image = None
+    if p.objective == "full":
+        gray = [[_grey_frame(capture.path, take, cam, f) for cam in session.cameras] for f in frames]
+        image = ImageTerm(gray, model.faces, sample_vertices(model.basis, spread, p.image_samples), p.image_weight,
+                          p.image_sigma, p.image_huber, tuple(p.image_blur_px), p.image_rounds, p.image_tolerance)
     started = time.perf_counter()
     track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames], lm.confidence[frames],
-                         lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap)
+                         lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap,
+                         image)
     ctx.metrics.update({"seconds": time.perf_counter() - started, "frames": len(frames)})
     arrays = {"frames": frames}
     gt = ground_truth(capture.path)
@@ -57,6 +67,14 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     out.mkdir(parents=True)
     track.save(out / f"{frames[0]:06d}.npz")
     np.savez_compressed(out / f"{frames[0]:06d}.truth.npz", **arrays)
+
+
+def _grey_frame(capture: Path, take: str, camera: str, frame: int):
+    """A camera-frame of the frame store as a grey image, or None where it is missing (E_img skips the camera)."""
+    import cv2
+
+    path = capture / "frames" / take / camera / f"{frame:06d}.png"
+    return cv2.imread(str(path), cv2.IMREAD_GRAYSCALE) if path.is_file() else None
 
 
 def run(ctx: StageContext) -> None:

@@ -36,6 +36,10 @@ class TakeTrack:
         with np.load(path) as data:
             return cls(**{f.name: data[f.name] for f in fields(cls)})
 
+    def slice(self, frames: np.ndarray) -> TakeTrack:
+        """The frames (indices into the take) of this track."""
+        return TakeTrack(**{f.name: getattr(self, f.name)[frames] for f in fields(self)})
+
     @classmethod
     def concatenate(cls, parts: list[TakeTrack]) -> TakeTrack:
         return cls(**{f.name: np.concatenate([getattr(p, f.name) for p in parts]) for f in fields(cls)})

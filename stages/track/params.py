@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -13,4 +15,13 @@ class TrackParams(BaseModel):
     tolerance: float = Field(1e-7, gt=0, description="relative decrease of the cost that ends a frame's solve")
     min_landmarks: int = Field(20, ge=6, description="triangulated landmarks a frame needs to be tracked")
     max_gap: int = Field(3, ge=0, description="untracked frames bridged by interpolation (flagged), at most")
+    objective: Literal["full", "landmarks"] = Field(
+        "full", description="full: E_img + landmarks + prior (Eq. 4); landmarks: without E_img")
+    image_weight: float = Field(4.0, ge=0, description="E_img: px^2 cost of one observation at a residual of image_sigma")
+    image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
+    image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
+    image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")
+    image_blur_px: list[float] = Field([1.5], min_length=1, description="E_img: blur of the images per level, coarse to fine")
+    image_rounds: int = Field(1, ge=1, description="E_img: alternations of references and solve per blur level")
+    image_tolerance: float = Field(1e-3, gt=0, description="E_img: relative decrease of the cost that ends a solve")
     overlays: int = Field(3, ge=0, description="sample frames with the projected mesh in the report")

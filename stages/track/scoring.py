@@ -52,11 +52,14 @@ def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray
     vertex = np.full(len(frames), np.nan)
     floor = np.full(len(frames), np.nan)
     b_true = np.full((len(frames), len(model.basis)), np.nan)
-    if face_rig is not None and len(face_rig.vertices) == len(model.x0):  # else: pose errors only
+    # the truth's weights are the performance's controls, by name (a face rig read from disk lists its targets
+    # in file order); a supplied rig driven through blends of its own targets gets pose errors only
+    controls = gt.labels(take)["controls"]
+    if face_rig is not None and len(face_rig.vertices) == len(model.x0) and set(controls) <= set(face_rig.targets):
         skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
         flat = model.basis.reshape(len(model.basis), -1)
         for i, f in enumerate(frames):
-            local = face_rig.deformed(truth["weights"][f])
+            local = face_rig.deformed(dict(zip(controls, truth["weights"][f])))
             coefficients = flat @ (local - model.x0).ravel()  # B is orthonormal: the projection's weights
             b_true[i] = coefficients
             best = deformed(model.x0, model.basis, coefficients)

@@ -20,6 +20,8 @@ from calibration.camera import Camera
 from calibration.poses import axis_angle_from_R
 from stages.facemodel.posing import perturbed, posed_mesh
 
+from .photometric import PhotometricTerm
+
 
 @dataclass
 class FrameFit:
@@ -42,8 +44,8 @@ def rigid_start(model_points: np.ndarray, world_points: np.ndarray) -> np.ndarra
     return np.concatenate([cw - R @ ca, axis_angle_from_R(R)])
 
 
-def _residuals(cameras: list[Camera], x0, basis, landmarks, pose6, b, points, weights, jacobian: bool):
-    """Pixel errors (C, 68, 2) and, with jacobian, d(errors)/d(step) (C, 68, 2, 6 + K)."""
+def _landmark_block(cameras: list[Camera], x0, basis, landmarks, pose6, b, points, weights, jacobian: bool):
+    """Pixel errors (C*68, 2), d(errors)/d(step) (C*68, 2, 6 + K) or None, and the weights (C*68,)."""
     out = posed_mesh(x0, basis, pose6, b, landmarks, jacobian=jacobian)
     world, J_world = out if jacobian else (out, None)
     errors = np.zeros((len(cameras), len(landmarks), 2))
@@ -57,49 +59,71 @@ def _residuals(cameras: list[Camera], x0, basis, landmarks, pose6, b, points, we
         else:
             px = cam.project(world)
         errors[c] = px - np.nan_to_num(points[c])
-    return errors, J
+    n = len(cameras) * len(landmarks)
+    return errors.reshape(n, 2), None if J is None else J.reshape(n, 2, -1), weights.ravel()
+
+
+def _robust(r: np.ndarray, w: np.ndarray, huber: float) -> tuple[float, np.ndarray]:
+    """Huber cost of weighted residual blocks r (M, d) and the IRLS weights (M,) of its Gauss-Newton step."""
+    e2 = (r**2).sum(-1)
+    rho = np.where(e2 <= huber**2, e2, 2 * huber * np.sqrt(e2) - huber**2)
+    norm = np.sqrt(e2)
+    return float((w * rho).sum()), w * np.where(norm <= huber, 1.0, huber / np.maximum(norm, 1e-12))
+
+
+def _normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """J^T W J and J^T W r of residual blocks r (M, d), J (M, d, D), weights (M,)."""
+    used = w > 0
+    Jf = J[used].reshape(-1, J.shape[-1])
+    wf = np.repeat(w[used], J.shape[1])
+    return (Jf * wf[:, None]).T @ Jf, Jf.T @ (wf * r[used].ravel())
 
 
 def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
               points: np.ndarray, confidence: np.ndarray, pose6: np.ndarray, b: np.ndarray, gamma: float = 1.0,
               huber_px: float = 3.0, iterations: int = 20, tolerance: float = 1e-7,
-              rigid_only: bool = False) -> FrameFit:
+              rigid_only: bool = False, photometric: PhotometricTerm | None = None) -> FrameFit:
     """Fit one frame: points (C, 68, 2), confidence (C, 68); pose6, b the start; spread (K,) the
-    components' standard deviations. rigid_only: the pose alone, b held (the initial registration)."""
+    components' standard deviations. rigid_only: the pose alone, b held (the initial registration).
+    photometric: E_img with its references set (photometric.py), added to the landmark and prior terms."""
     weights = np.where(np.isfinite(points).all(axis=-1), confidence, 0.0)
     K = len(b)
     free = np.arange(6) if rigid_only else np.arange(6 + K)
     prior = np.zeros(6 + K)
     prior[6:] = gamma / spread**2
 
-    def cost(errors: np.ndarray, b_: np.ndarray) -> float:
-        e2 = (errors**2).sum(-1)
-        rho = np.where(e2 <= huber_px**2, e2, 2 * huber_px * np.sqrt(e2) - huber_px**2)
-        return float((weights * rho).sum() + (prior[6:] * b_**2).sum())
+    def evaluate(pose6_: np.ndarray, b_: np.ndarray):
+        """Cost, gradient and Gauss-Newton matrix at (pose6_, b_), and the landmark errors."""
+        r, J, w = _landmark_block(cameras, x0, basis, landmarks, pose6_, b_, points, weights, True)
+        cost, w_irls = _robust(r, w, huber_px)
+        H, g = _normal_equations(r, J, w_irls)
+        if photometric is not None:
+            world, J_world = posed_mesh(x0, basis, pose6_, b_, photometric.samples, jacobian=True)
+            r_img, J_img, w_img = photometric.residuals(world, J_world)
+            cost_img, w_img = _robust(r_img, w_img, photometric.huber)
+            cost += cost_img
+            H_img, g_img = _normal_equations(r_img, J_img, w_img)
+            H, g = H + H_img, g + g_img
+        cost += float((prior[6:] * b_**2).sum())
+        H[np.diag_indices_from(H)] += prior
+        g[6:] += prior[6:] * b_
+        return cost, g, H, r
 
-    errors, J = _residuals(cameras, x0, basis, landmarks, pose6, b, points, weights, True)
-    current = cost(errors, b)
+    current, g, H, errors = evaluate(pose6, b)
     damping = 1e-3
     converged = False
     it = 0
     while it < iterations:
         it += 1
-        norm = np.linalg.norm(errors, axis=-1)
-        w = weights * np.where(norm <= huber_px, 1.0, huber_px / np.maximum(norm, 1e-12))  # IRLS weights of Huber
-        H = np.einsum("ck,ckip,ckiq->pq", w, J, J)
-        g = np.einsum("ck,ckip,cki->p", w, J, errors)
-        H[np.diag_indices_from(H)] += prior
-        g[6:] += prior[6:] * b
         Hf, gf = H[np.ix_(free, free)], g[free]
         improved = False
         while damping < 1e8:
             step = np.zeros(6 + K)
             step[free] = np.linalg.solve(Hf + damping * np.diag(np.diag(Hf) + 1e-12), -gf)
             trial_pose, trial_b = perturbed(pose6, step), b + step[6:]
-            trial_errors, trial_J = _residuals(cameras, x0, basis, landmarks, trial_pose, trial_b, points, weights, True)
-            trial = cost(trial_errors, trial_b)
+            trial, trial_g, trial_H, trial_errors = evaluate(trial_pose, trial_b)
             if trial <= current:
-                pose6, b, errors, J = trial_pose, trial_b, trial_errors, trial_J
+                pose6, b, g, H, errors = trial_pose, trial_b, trial_g, trial_H, trial_errors
                 improved = current - trial <= tolerance * max(current, 1e-12) or np.abs(step).max() < 1e-9
                 current = trial
                 damping = max(damping / 10, 1e-9)
@@ -111,18 +135,57 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
         if improved:
             converged = True
             break
+    e2 = ((errors**2).sum(-1)).reshape(weights.shape)
     total = weights.sum()
-    e2 = (errors**2).sum(-1)
     per_camera = np.sqrt((weights * e2).sum(1) / np.where(weights.sum(1) > 0, weights.sum(1), np.nan))
     return FrameFit(pose6, b, float(np.sqrt((weights * e2).sum() / max(total, 1e-12))), per_camera, it, converged)
 
 
+def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, faces: np.ndarray,
+                       landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, fit: FrameFit,
+                       term: PhotometricTerm, gamma: float, huber_px: float, iterations: int, image_tolerance: float,
+                       blurs_px: tuple[float, ...], rounds: int) -> FrameFit:
+    """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine)
+    `rounds` alternations of the references (gains, appearances) and a Levenberg-Marquardt solve, which
+    stops at a relative decrease of image_tolerance (image noise makes the last digits meaningless)."""
+    total_iterations = fit.iterations
+    term.set_visibility(posed_mesh(x0, basis, fit.pose6, fit.b), faces)  # moves of a millimetre or two do not change it
+    for blur in blurs_px:
+        term.set_blur(blur)
+        for _ in range(rounds):
+            term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b, term.samples))
+            fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma, huber_px,
+                            iterations, image_tolerance, photometric=term)
+            total_iterations += fit.iterations
+    fit.iterations = total_iterations
+    return fit
+
+
+@dataclass
+class ImageTerm:
+    """E_img's configuration for a run of frames: the images, the mesh, the samples and the weights."""
+
+    gray: list[list[np.ndarray | None]]  # per frame, per camera (H, W) uint8 (None: missing)
+    faces: np.ndarray  # (F, 3) of the model
+    samples: np.ndarray  # (P,) vertex ids (photometric.sample_vertices)
+    weight: float
+    sigma: float
+    huber: float
+    blurs_px: tuple[float, ...]
+    rounds: int
+    tolerance: float
+
+    def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm:
+        return PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber)
+
+
 def track_frames(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
                  points: np.ndarray, confidence: np.ndarray, points3d: np.ndarray, gamma: float, huber_px: float,
-                 iterations: int, tolerance: float, min_landmarks: int, max_gap: int):
+                 iterations: int, tolerance: float, min_landmarks: int, max_gap: int, image: ImageTerm | None = None):
     """A run of frames: points (T, C, 68, 2), confidence (T, C, 68), points3d (T, 68, 3) from the landmarks
-    stage. Frames with fewer than min_landmarks triangulated points are untracked; gaps of at most max_gap
-    such frames between tracked ones are interpolated (and flagged). Returns a TakeTrack."""
+    stage; with `image`, each frame's landmark fit is refined with E_img. Frames with fewer than
+    min_landmarks triangulated points are untracked; gaps of at most max_gap such frames between tracked
+    ones are interpolated (and flagged). Returns a TakeTrack."""
     from .artifact import TakeTrack
 
     T, C, K = len(points), len(cameras), len(spread)
@@ -139,6 +202,10 @@ def track_frames(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, sprea
                              iterations, tolerance, rigid_only=True).pose6
         fit = fit_frame(cameras, x0, basis, spread, landmarks, points[t], confidence[t], pose, b, gamma, huber_px,
                         iterations, tolerance)
+        if image is not None:
+            fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points[t], confidence[t], fit,
+                                     image.frame(cameras, t), gamma, huber_px, iterations, image.tolerance,
+                                     image.blurs_px, image.rounds)
         pose, b = fit.pose6, fit.b
         out.pose[t], out.b[t], out.rmse_px[t], out.residual_px[t] = fit.pose6, fit.b, fit.rmse_px, fit.residual_px
         out.iterations[t], out.converged[t], out.tracked[t] = fit.iterations, fit.converged, True

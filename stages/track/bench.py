@@ -1,0 +1,84 @@
+"""Track benchmarks on a synthetic preset (FACESTUDIO_BENCH_PRESET, default demo): frames per second of the
+solve on 2 cores for landmarks-only and the full objective (E_img), against the camera count (6, 12 and
+32: the studio preset's). The 32-camera case cycles the preset's cameras, so the cost of 32 views is
+measured on real frames. FACESTUDIO_BENCH_STORE reuses a store that has the preset's stages up to
+landmarks (default: a fresh temporary one)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.benchmarks import Result, benchmark
+
+REPO = Path(__file__).resolve().parents[2]
+CAMERA_COUNTS = (6, 12, 32)
+
+
+@benchmark("track")
+def track_benchmarks() -> list[Result]:
+    from calibration.exports import read_cameras_json
+    from pipeline.executors import make_executor
+    from pipeline.runner import Engine
+    from pipeline.spec import load_dataset
+    from pipeline.store import ArtifactStore
+    from stages.capture.session import Session
+    from stages.facemodel.model import FaceModel
+    from stages.ground_truth import ground_truth
+    from stages.landmarks.artifact import LandmarksArtifact
+
+    from . import _grey_frame
+    from .params import TrackParams
+    from .photometric import sample_vertices
+    from .scoring import score_chunk
+    from .solve import ImageTerm, track_frames
+
+    preset = os.environ.get("FACESTUDIO_BENCH_PRESET", "demo")
+    dataset = load_dataset(REPO / "datasets" / f"{preset}.yaml")
+    p = TrackParams()
+    results: list[Result] = []
+    with tempfile.TemporaryDirectory(prefix="fs-bench-track-") as tmp:
+        store = Path(os.environ.get("FACESTUDIO_BENCH_STORE", Path(tmp) / "store"))
+        with Engine(dataset, ArtifactStore(store)) as engine:
+            _, states = engine.run(until="landmarks", executor=make_executor("local", 2, None))
+            keys = {s.stage: s.key for s in states}
+            folder = {stage: engine.store.artifact_dir(stage, key) for stage, key in keys.items()}
+            session = Session.load(folder["capture"])
+            all_cameras = read_cameras_json(folder["calibrate"] / "cameras.json", session.cameras)
+            model = FaceModel.load(folder["facemodel"] / "model.npz")
+            spread = model.singular_values[:len(model.basis)] / np.sqrt(len(model.target_names))
+            take = next(iter(session.takes))
+            frames = np.arange(min(16, session.takes[take]))
+            lm = LandmarksArtifact.load(folder["landmarks"]).take(take)
+            gray = [[_grey_frame(folder["capture"], take, cam, f) for cam in session.cameras] for f in frames]
+            samples = sample_vertices(model.basis, spread, p.image_samples)
+            truth = ground_truth(folder["capture"])
+            for count in CAMERA_COUNTS:
+                pick = np.arange(count) % len(all_cameras)
+                cameras = [all_cameras[i] for i in pick]
+                for objective in ("landmarks", "full"):
+                    image = None
+                    if objective == "full":
+                        image = ImageTerm([[g[i] for i in pick] for g in gray], model.faces, samples, p.image_weight,
+                                          p.image_sigma, p.image_huber, tuple(p.image_blur_px), p.image_rounds,
+                                          p.image_tolerance)
+                    t0 = time.perf_counter()
+                    track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames][:, pick],
+                                         lm.confidence[frames][:, pick], lm.points3d[frames], p.gamma, p.huber_px,
+                                         p.iterations, p.tolerance, p.min_landmarks, p.max_gap, image)
+                    fps = len(frames) / (time.perf_counter() - t0)
+                    details = {"frames": len(frames), "take": take,
+                               "cameras": f"{count}" + (f" (the preset's {len(all_cameras)}, cycled)"
+                                                        if count > len(all_cameras) else "")}
+                    if truth is not None and count <= len(all_cameras):
+                        scores = score_chunk(truth, folder["capture"] / "rig", take, frames, cameras, model, track)
+                        details.update({k: float(np.sqrt(np.nanmean(scores[k] ** 2)))
+                                        for k in ("vertex_rmse_mm", "rot_err_deg", "trans_err_mm")})
+                    results.append({"name": f"track.fps.{preset}.{objective}.cameras{count}", "value": fps, "unit": "fps",
+                                    "target": "> 3 with 12 cameras (goal >= 10)" if count == 12 else None,
+                                    "details": details})
+    return results

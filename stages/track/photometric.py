@@ -1,0 +1,127 @@
+"""E_img of the paper's Eq. 4 as multi-view photometric consistency (the choice and its figures: docs/stages/track.md).
+
+For sample vertices v seen by camera c (stages/visibility.py: facing, not grazing, not occluded), the
+residual is r_cv = I_c(pi_c(x_v)) / g_c - a_v: the camera's grey level at the vertex's projection,
+divided by the camera's gain g_c, against the vertex's appearance a_v, the gain-corrected mean over the
+cameras that see it. a and g are solved in closed form at the current geometry, then the pose and the
+weights by Levenberg-Marquardt with a and g held (an alternation that lowers the same cost at each
+step). Diffuse shading is the same in every camera, so it cancels: the geometry is right where the
+cameras agree. The images are blurred (coarse to fine) so that the term sees errors of a few pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from calibration.camera import Camera
+from stages.mesh_geometry import vertex_normals
+from stages.visibility import camera_view
+
+
+def image_planes(gray: np.ndarray, sigma: float) -> np.ndarray:
+    """(H, W, 3) float32: the grey image in [0, 1] blurred by sigma (px), and its x and y derivatives."""
+    image = gray.astype(np.float32) / 255.0
+    if sigma > 0:
+        image = cv2.GaussianBlur(image, (0, 0), sigma)
+    dx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
+    dy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
+    return np.dstack([image, dx, dy])
+
+
+def sample(planes: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Bilinear samples (P, 3) of the planes at pixels px (P, 2), clamped at the border. In numpy, not
+    cv2.remap, whose fixed-point weights move in steps of 1/32 px: the solver needs a continuous cost."""
+    h, w = planes.shape[:2]
+    x = np.clip(px[:, 0], 0, w - 1.000001)
+    y = np.clip(px[:, 1], 0, h - 1.000001)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    top = planes[y0, x0] * (1 - fx) + planes[y0, x0 + 1] * fx
+    bottom = planes[y0 + 1, x0] * (1 - fx) + planes[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction: float = 0.1) -> np.ndarray:
+    """Vertex ids whose deformation (each component at one standard deviation) reaches `fraction` of the
+    largest: the surface the weights move, where E_img decides them; at most `count`, evenly drawn."""
+    motion = np.sqrt(np.einsum("k,knj->n", spread**2, basis**2))
+    ids = np.flatnonzero(motion >= fraction * motion.max())
+    if len(ids) > count:
+        ids = ids[np.linspace(0, len(ids) - 1, count).round().astype(np.int64)]
+    return ids
+
+
+@dataclass
+class PhotometricTerm:
+    """The image term of one frame: its cameras' grey images, the sample vertices, the term's weight."""
+
+    cameras: list[Camera]
+    gray: list[np.ndarray | None]  # per camera (H, W) uint8; None where the frame is missing
+    samples: np.ndarray  # (P,) vertex ids
+    weight: float  # cost of one observation at residual `sigma` (px^2, the landmark term's unit)
+    sigma: float  # grey-level noise scale of a residual (0-1 units)
+    huber: float  # Huber scale of the residual in units of sigma
+    min_cos: float = 0.3
+    planes: list[np.ndarray | None] = field(default_factory=list)
+    visible: np.ndarray | None = None  # (C, P) weights in [0, 1]
+    gain: np.ndarray | None = None  # (C,)
+    appearance: np.ndarray | None = None  # (P,)
+
+    def set_blur(self, blur_px: float) -> None:
+        self.planes = [None if g is None else image_planes(g, blur_px) for g in self.gray]
+
+    def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
+        """Which camera sees which sample on the posed mesh world (N, 3); a sample counts where two or more do."""
+        normals = vertex_normals(world, faces)[self.samples]
+        points = world[self.samples]
+        w = np.zeros((len(self.cameras), len(self.samples)))
+        for c, cam in enumerate(self.cameras):
+            if self.gray[c] is None:
+                continue
+            px = cam.project(world)
+            view = camera_view(cam, world, faces, points, normals, min_cos=self.min_cos, vertex_px=px,
+                               points_px=px[self.samples])
+            w[c] = np.where(view.visible, view.cos, 0.0)  # foreshortened samples blur more: trust them less
+        self.visible = w * ((w > 0).sum(axis=0) >= 2)
+
+    def _grey(self, world_samples: np.ndarray, jacobian: bool):
+        values = np.zeros((len(self.cameras), len(self.samples), 3))
+        J_px = np.zeros((len(self.cameras), len(self.samples), 2, 3)) if jacobian else None
+        for c, cam in enumerate(self.cameras):
+            if not (self.visible[c] > 0).any():
+                continue
+            if jacobian:
+                px, J_px[c] = cam.project(world_samples, jacobian=True)
+            else:
+                px = cam.project(world_samples)
+            values[c] = sample(self.planes[c], px)
+        return values, J_px
+
+    def set_reference(self, world_samples: np.ndarray, rounds: int = 3) -> None:
+        """Gains and appearances that best explain the samples at this geometry (alternating closed forms)."""
+        values, _ = self._grey(world_samples, False)
+        grey, w = values[..., 0], self.visible
+        gain = np.ones(len(self.cameras)) if self.gain is None else self.gain
+        for _ in range(rounds):
+            appearance = (w * grey / gain[:, None]).sum(0) / np.maximum(w.sum(0), 1e-12)
+            used = w.sum(1) > 0
+            gain = np.where(used, (w * grey * appearance).sum(1) / np.maximum((w * appearance**2).sum(1), 1e-12), 1.0)
+            gain = gain / np.exp(np.log(gain[used]).mean()) if used.any() else gain
+        self.gain = gain
+        self.appearance = (w * grey / gain[:, None]).sum(0) / np.maximum(w.sum(0), 1e-12)
+
+    def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
+        """(r (C*P, 1), J (C*P, 1, D) or None, w (C*P,)): residuals in units of sigma, and each one's weight."""
+        values, J_px = self._grey(world_samples, J_world is not None)
+        r = (values[..., 0] / self.gain[:, None] - self.appearance[None]) / self.sigma
+        w = self.weight * self.visible
+        J = None
+        if J_world is not None:
+            grad = values[..., 1:] / (self.gain[:, None, None] * self.sigma)  # (C, P, 2)
+            grad_world = (grad[:, :, None, :] @ J_px)[:, :, 0, :]  # (C, P, 3): d(residual)/d(world point)
+            J = (grad_world[:, :, None, :] @ J_world[None])  # (C, P, 1, D)
+            J = J.reshape(-1, 1, J.shape[-1])
+        return r.reshape(-1, 1), J, w.ravel()
