@@ -135,3 +135,26 @@ stages:
       - {check: "frames > 0", severity: error}
       - {check: "label_change_frac < 0.02", severity: warn}
       - {check: "heldout_psnr_db >= 28", severity: warn, optional: true}
+  roi:
+    run: stages.roi:run
+    description: >-
+      Every textured frame cropped to facemodel's texture-space ROI (the paper's Fig. 2) and resized, with the
+      frame's PCA weights from track: the training set of the vae.
+    inputs: [facemodel, texture, track]
+    select:
+      facemodel: [model.npz]
+    params_model: stages.roi.params:RoiParams
+    checks:
+      - {check: "frames > 0", severity: error}
+  vae:
+    run: stages.vae:run
+    description: >-
+      The neural face model (Fig. 3): a convolutional texture encoder and a fully connected bottleneck joining it with
+      the 15 PCA weights into one latent per frame, texture and geometry decoders, a texture discriminator; L1 +
+      adversarial + MSE + KL; held out by whole blocks of frames; checkpoints, resume, deterministic from its seed.
+    inputs: [roi]
+    params_model: stages.vae.params:VAEParams
+    checks:
+      - {check: "diverged == 0", severity: error}
+      - {check: "psnr_test_db >= 28", severity: warn}
+      - {check: "pca_rmse_test < 0.3", severity: warn}

@@ -23,3 +23,11 @@ params:
     coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable
   landmark_predictor:
     min_faces: 12  # 3 annotated frames x 6 cameras (4 % of the tiny takes); the demo has some 20 frames x 12 cameras
+  roi:
+    size: 32
+  vae:  # a small network for a short run: the test checks the plumbing, the demo the quality
+    latent: 32
+    width: 16
+    epochs: 20
+    block_frames: 10
+    heldout_every: 4

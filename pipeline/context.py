@@ -142,6 +142,8 @@ class StageContext:
     chunks: list[ChunkResult] = field(default_factory=list)
     items: list[Item] = field(default_factory=list)
     previous: InputArtifact | None = None  # the version this stage had in the latest run before, for diffs
+    # kept across failed and interrupted runs of this key (a long training's checkpoints), removed once it succeeds
+    work_dir: Path | None = None
 
     def __post_init__(self) -> None:
         if self.report is None:

@@ -145,8 +145,13 @@ class LocalExecutor:
                 for fut in finished:
                     on_done(fut.result())
         except BaseException:
-            for fut in pending:
-                fut.cancel()
+            # the chunks still running belong to a failed stage: stop them now rather than wait (minutes for a
+            # take's textures); the next stage gets a fresh pool
+            processes = getattr(self.pool, "_processes", None) or {}  # ProcessPoolExecutor's own, by pid
+            for process in list(processes.values()):
+                process.terminate()
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = None
             raise
 
     def close(self) -> None:

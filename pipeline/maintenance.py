@@ -83,7 +83,7 @@ def gc(store: ArtifactStore, keep_last: int) -> list[Path]:
                 if chunk_root not in kept_chunks:
                     shutil.rmtree(chunk_root)
                     removed.append(chunk_root)
-            for failed in sorted(store.root.glob("failed/*/*")):
+            for failed in sorted(store.root.glob("failed/*/*")) + sorted(store.root.glob("work/*/*")):
                 if (failed.parent.name, failed.name) not in keep:
                     shutil.rmtree(failed)
                     removed.append(failed)

@@ -267,7 +267,8 @@ class Engine:
         started = time.perf_counter()
         progress = Progress(lambda d, n, t: self.observer.stage_progress(name, d, n, t))
         ctx = StageContext(stage=name, params=dict(self.dataset.params[name]), inputs=self._inputs(stage, states),
-                           sources=self.sources_of(stage), out_dir=tmp, log=logger, progress=progress)
+                           sources=self.sources_of(stage), out_dir=tmp, log=logger, progress=progress,
+                           work_dir=self.store.work_dir(name, key))
         previous = self.catalog.previous_key(name, self.dataset.name, key)
         earlier = self.store.manifest(name, previous) if previous else None
         if previous and earlier:
@@ -298,6 +299,7 @@ class Engine:
             }
             self.store.publish(tmp, manifest)
             self.catalog.record_artifact(manifest, run_id)
+            shutil.rmtree(ctx.work_dir, ignore_errors=True)
             state.digest, state.seconds = manifest["digest"], seconds
             return state, manifest
         except UserError:

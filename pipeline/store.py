@@ -97,6 +97,10 @@ class ArtifactStore:
     def chunk_dir(self, stage: str, key: str) -> Path:
         return self.root / stage / ".chunks" / key
 
+    def work_dir(self, stage: str, key: str) -> Path:
+        """Scratch that outlives a failed or interrupted run of one stage key (e.g. training checkpoints)."""
+        return self.root / "work" / stage / key
+
     def failed_dir(self, stage: str, key: str) -> Path:
         return self.root / "failed" / stage / key
 
@@ -120,7 +124,7 @@ class ArtifactStore:
         if not self.root.exists():
             return
         for stage_dir in sorted(self.root.iterdir()):
-            if not stage_dir.is_dir() or stage_dir.name in ("tmp", "failed"):
+            if not stage_dir.is_dir() or stage_dir.name in ("tmp", "failed", "work"):
                 continue
             for art in sorted(stage_dir.iterdir()):
                 if art.is_dir() and not art.name.startswith("."):

@@ -159,8 +159,9 @@ ALL_CACHED = {s: "cached" for s in ("capture", "facemodel", "annotations", "cali
 
 
 def _status(spec: Path, store: Path) -> dict:
+    """The states of the stages up to track (the runs below stop there: texture would only add minutes)."""
     out = json.loads(facestudio("status", "--dataset", str(spec), "--store", str(store), "--json").stdout)
-    return {k: v["state"] for k, v in out["stages"].items()}
+    return {k: v["state"] for k, v in out["stages"].items() if k in ALL_CACHED}
 
 
 def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
@@ -171,7 +172,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     rec = tmp_path / "recording"
     facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
     spec, store = rec / "dataset.yaml", tmp_path / "store"
-    first = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    first = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
     assert first["ok"]
     eaf = rec / "annotations" / "speech01.eaf"
     text = eaf.read_text()
@@ -179,7 +180,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     fixed = "a" if first_label != "a" else "E"
     eaf.write_text(text.replace(f"<ANNOTATION_VALUE>{first_label}<", f"<ANNOTATION_VALUE>{fixed}<", 1))
     assert _status(spec, store) == {**ALL_CACHED, "annotations": "stale"}
-    second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
     assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"annotations"}
     art = store / "annotations" / second["stages"]["annotations"]["key"]
     manifest = json.loads((art / "manifest.json").read_text())
@@ -188,7 +189,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     change = next(b for b in rows if b.get("title", "").startswith("changes since"))["rows"][0]
     assert change["take"] == "speech01" and change["change"] == "relabelled"
     eaf.write_text(eaf.read_text().replace("<TIME_ORDER>", "<!-- checked by QA -->\n    <TIME_ORDER>", 1))
-    third = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    third = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
     assert third["stages"]["annotations"]["state"] == "ran"
     assert third["stages"]["annotations"]["digest"] == second["stages"]["annotations"]["digest"]
     assert _status(spec, store) == ALL_CACHED
@@ -198,12 +199,12 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     points[30] += (1.5, -0.5)
     write_pts(pts, points)
     assert _status(spec, store) == {**ALL_CACHED, "landmark_predictor": "stale", "landmarks": "stale", "track": "stale"}
-    fourth = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--json").stdout)
+    fourth = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
     assert {k for k, v in fourth["stages"].items() if v["state"] == "ran"} == {"landmark_predictor", "landmarks", "track"}
     assert fourth["stages"]["landmarks"]["chunks_reused"] == 0  # a new predictor: every chunk again
     lines = pts.read_text().splitlines()
     pts.write_text("\n".join(lines[:-2] + lines[-1:]) + "\n")  # 67 points
-    proc = facestudio("run", "--dataset", str(spec), "--store", str(store), check=False)
+    proc = facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", check=False)
     assert proc.returncode == 2 and f"{pts.name}" in proc.stderr and "68 are needed" in proc.stderr
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import os
 import signal
 import subprocess
@@ -102,6 +103,18 @@ def test_failing_stage_blocks_dependents_only(toy):
     assert "RuntimeError: toy failure" in log.read_text()
     assert toy.status()["side"] == "failed"
     assert not list((toy.store / "tmp").iterdir())
+
+
+def test_a_failing_chunk_stops_the_chunks_still_running(toy, tmp_path):
+    """One chunk fails while another sleeps for a minute: the run ends without waiting for the sleeper."""
+    marker = tmp_path / "slow"
+    items = sorted(p.stem for p in (toy.root / "data" / "takes").rglob("*.txt"))
+    env = {"TOY_SLOW_MARKER": str(marker), "TOY_SLOW_ITEM": items[0], "TOY_FAIL_ITEM": items[-1]}
+    proc = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), "--json", "--workers", "2",
+                  check=False, env=env, timeout=45)  # the sleeping chunk alone would take 60 s
+    summary = json.loads(proc.stdout)
+    assert summary["stages"]["square"]["state"] == "failed"
+    assert "toy chunk failure" in summary["stages"]["square"]["message"]
 
 
 def test_error_check_stops_dependents_and_warn_does_not(toy):

@@ -80,8 +80,9 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
                  p: TextureParams, write: Callable[[int, np.ndarray, np.ndarray, np.ndarray], None],
                  heldout: int | None = None, render: Callable | None = None, eye_texels: np.ndarray | None = None,
                  progress: Callable[[str, int, int], None] | None = None) -> TakeTextures:
-    """Textures of every tracked frame of one take; texels of triangles seen in some frame but not in this one
-    are filled from their neighbours. write(t, texture, filled, labels) receives each frame's texture
+    """Textures of every tracked frame of one take, written window by window as the labels become final;
+    texels of triangles that face a camera but that no camera sees in a frame are filled from their neighbours.
+    write(t, texture, filled, labels) receives each frame's texture
     (size, size, 3) float32, its filled mask and its triangle labels. Untracked frames get no texture.
     heldout: the camera left out of the held-out check on the first eval_frames frames; render(camera, world,
     texture, filled) -> (image, mask): the textured mesh in a camera."""
@@ -90,7 +91,7 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
     frames = np.flatnonzero(tracked)
     # the back of the head faces no camera: leave it out of every per-frame step (the mouth's inside faces
     # the cameras, so it stays)
-    full_faces = faces
+    full_faces, full_x0, full_basis = faces, x0, basis
     active = facing_triangles(cameras, posed_mesh(x0, basis, pose[frames[0]], b[frames[0]]), faces)
     vertex_ids, faces = np.unique(faces[active], return_inverse=True)
     faces = faces.reshape(-1, 3)
@@ -107,52 +108,59 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
     gains = camera_gains(vertex_colours(world0, cameras, first, visible_vertices(cameras, world0, faces, first, p.min_cos)))
     evaluated = min(p.eval_frames, len(frames)) if heldout is not None else 0
     kept: dict[int, FrameTerms] = {}
+    window_images: dict[int, tuple[np.ndarray, Images]] = {}  # a window's posed meshes and frames, until textured
 
     def terms_at(k: int) -> FrameTerms:
         t0 = time.perf_counter()
         t = frames[k]
-        out = frame_terms(cameras, images_at(t), gains, posed_mesh(x0, basis, pose[t], b[t]), faces, edge_vertices,
-                          p.data_term, p.min_cos)
+        world, images = posed_mesh(x0, basis, pose[t], b[t]), images_at(t)
+        window_images[k] = (world, images)
+        out = frame_terms(cameras, images, gains, world, faces, edge_vertices, p.data_term, p.min_cos)
         if k < evaluated:
             kept[k] = out
         seconds["terms"] += time.perf_counter() - t0
         return out
 
+    before, after, unfilled, eyes = [], [], [], np.full(len(pose), np.nan)
+    region = np.zeros((texmap.size, texmap.size), bool)
+    region[texmap.rows, texmap.cols] = True
+
+    def texture_window(first: int, labels: np.ndarray) -> None:
+        t0 = time.perf_counter()
+        for k in range(first, first + len(labels)):
+            world, images = window_images.pop(k)
+            t = frames[k]
+            frame_labels = labels[k - first].astype(np.int64)
+            colours = vertex_colours(world, cameras, images, visible_vertices(cameras, world, faces, images, p.min_cos))
+            colours = colours / gains[:, None, :]
+            corrections = seam_levelling(faces, frame_labels, colours, p.seam_smoothness) if p.seam_levelling else None
+            before.append(seam_error(faces, frame_labels, colours))
+            after.append(seam_error(faces, frame_labels, colours, corrections))
+            texture, filled = synthesize(texmap, world, faces, frame_labels, cameras, images, gains, corrections)
+            texture, filled_after, missing = fill_unseen(texture, filled, region)
+            unfilled.append(missing)
+            if eye_texels is not None:
+                eyes[t] = float(texture[eye_texels].mean())
+            full_labels = np.full(len(full_faces), -1, np.int64)
+            full_labels[active] = frame_labels
+            write(int(t), texture, filled_after, full_labels)
+        window_images.clear()  # the carried frame is textured already
+        seconds["synthesis"] += time.perf_counter() - t0
+
     t0 = time.perf_counter()
     selection = solve_take(terms_at, len(frames), pair_faces, weights, p.window, max_sweeps=p.sweeps,
-                           progress=(lambda d, n: progress("select", d, n)) if progress else None)
-    seconds["solve"] = time.perf_counter() - t0 - seconds["terms"]
-    region = np.zeros((texmap.size, texmap.size), bool)
-    seen = (selection.labels >= 0).any(axis=0)
-    region[texmap.rows[seen[texmap.face]], texmap.cols[seen[texmap.face]]] = True
-    before, after, unfilled, eyes = [], [], [], np.full(len(pose), np.nan)
-    t0 = time.perf_counter()
-    for k, t in enumerate(frames):
-        world = posed_mesh(x0, basis, pose[t], b[t])
-        images = images_at(t)
-        labels = selection.labels[k].astype(np.int64)
-        colours = vertex_colours(world, cameras, images, visible_vertices(cameras, world, faces, images, p.min_cos))
-        colours = colours / gains[:, None, :]
-        corrections = seam_levelling(faces, labels, colours, p.seam_smoothness) if p.seam_levelling else None
-        before.append(seam_error(faces, labels, colours))
-        after.append(seam_error(faces, labels, colours, corrections))
-        texture, filled = synthesize(texmap, world, faces, labels, cameras, images, gains, corrections)
-        texture, filled_after, missing = fill_unseen(texture, filled, region)
-        unfilled.append(missing)
-        if eye_texels is not None:
-            eyes[t] = float(texture[eye_texels].mean())
-        full_labels = np.full(len(full_faces), -1, np.int64)
-        full_labels[active] = labels
-        write(int(t), texture, filled_after, full_labels)
-        if progress:
-            progress("synthesis", k + 1, len(frames))
-    seconds["synthesis"] = time.perf_counter() - t0
+                           progress=(lambda d, n: progress("frames", d, n)) if progress else None, on_window=texture_window)
+    seconds["solve"] = time.perf_counter() - t0 - seconds["terms"] - seconds["synthesis"]
     selection.energy["label_change_frac"] = label_change_frac(selection.labels)
     evaluation, heldout_views = {}, {}
     if evaluated:
         t0 = time.perf_counter()
+        def render_take(camera: Camera, t: int, texture: np.ndarray, filled: np.ndarray):
+            return render(camera, posed_mesh(full_x0, full_basis, pose[t], b[t]), texture, filled)  # the whole head
+
         evaluation, heldout_views = _heldout(cameras, x0, basis, faces, texmap, region, pose, b, frames[:evaluated],
-                              [kept[k] for k in range(evaluated)], images_at, gains, heldout, pair_faces, weights, p, render)
+                                             [kept[k] for k in range(evaluated)], images_at, gains, heldout, pair_faces,
+                                             weights, p, render_take)
         seconds["heldout"] = time.perf_counter() - t0
     return TakeTextures(selection, gains, float(np.nanmean(before)), float(np.nanmean(after)),
                         float(np.mean(unfilled)), seconds, evaluation, eyes, heldout_views, len(faces))
@@ -167,8 +175,8 @@ def psnr_db(rendered: np.ndarray, real: np.ndarray, mask: np.ndarray) -> float:
 def _heldout(cameras, x0, basis, faces, texmap, region, pose, b, frames, terms, images_at, gains, heldout: int,
              pair_faces, weights, p: TextureParams, render) -> tuple[dict[str, float], dict]:
     """heldout_psnr_db of the full energy and of the two baselines (argmin D; no temporal term) on `frames`:
-    each labelled without camera `heldout`, textured, rendered into it and compared with its frame; and the
-    first frame's (rendered, real, mask) per method."""
+    each labelled without camera `heldout`, textured, rendered into it (render(camera, frame, texture, filled))
+    and compared with its frame; and the first frame's (rendered, real, mask) per method."""
     masked = []
     for ft in terms:
         cost = ft.cost.copy()
@@ -191,7 +199,7 @@ def _heldout(cameras, x0, basis, faces, texmap, region, pose, b, frames, terms, 
                 corrections = seam_levelling(faces, labels, colours / gains[:, None, :], p.seam_smoothness)
             texture, filled = synthesize(texmap, world, faces, labels, cameras, sources, gains, corrections)
             texture, filled, _ = fill_unseen(texture, filled, region)
-            rendered, mask = render(cameras[heldout], world, texture, filled)
+            rendered, mask = render(cameras[heldout], t, texture, filled)
             rendered = np.clip(rendered * gains[heldout], 0, 1)
             scores.append(psnr_db(rendered, images[heldout], mask))
             if k == 0:

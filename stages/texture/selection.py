@@ -62,7 +62,7 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
     C, F = len(cameras), len(faces)
     normals = face_normals(world, faces)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
-    centroids = world[faces].mean(axis=1)
+    centroids = (world[faces[:, 0]] + world[faces[:, 1]] + world[faces[:, 2]]) / 3
     quality = np.zeros((F, C))
     area = np.zeros((F, C))
     colour = np.zeros((len(edge_vertices), C, 3), np.float32)
@@ -70,12 +70,15 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
         if images[c] is None or (excluded is not None and excluded[c]):
             continue
         px = cam.project(world)
-        tri = px[faces]
+        p0, p1, p2 = px[faces[:, 0]], px[faces[:, 1]], px[faces[:, 2]]
         # a centroid's or an edge midpoint's image is that of its corners' mean to well under a pixel on a
         # mesh whose triangles span a few pixels: one projection per vertex serves all three
-        view = camera_view(cam, world, faces, centroids, normals, min_cos=min_cos, vertex_px=px, points_px=tri.mean(axis=1))
-        a = 0.5 * np.abs(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]))
-        inside = ((tri >= 0) & (tri <= [cam.width - 1, cam.height - 1])).all(axis=(1, 2))
+        view = camera_view(cam, world, faces, centroids, normals, min_cos=min_cos, vertex_px=px,
+                           points_px=(p0 + p1 + p2) / 3)
+        u, v = p1 - p0, p2 - p0
+        a = 0.5 * np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
+        in_image = (px[:, 0] >= 0) & (px[:, 0] <= cam.width - 1) & (px[:, 1] >= 0) & (px[:, 1] <= cam.height - 1)
+        inside = in_image[faces[:, 0]] & in_image[faces[:, 1]] & in_image[faces[:, 2]]
         ok = view.visible & inside & (a > 0)
         area[ok, c] = a[ok]
         quality[ok, c] = a[ok]
@@ -84,7 +87,7 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
             gy, gx = np.gradient(grey)
             magnitude = np.sqrt(gx**2 + gy**2)[..., None].repeat(3, axis=2)
             quality[ok, c] *= sample(magnitude, view.px[ok])[:, 0] + 1e-3
-        colour[:, c] = sample(images[c], px[edge_vertices].mean(axis=1)) / gains[c]
+        colour[:, c] = sample(images[c], 0.5 * (px[edge_vertices[:, 0]] + px[edge_vertices[:, 1]])) / gains[c]
     best = quality.max(axis=1, keepdims=True)
     cost = np.where(quality > 0, 1.0 - quality / np.maximum(best, 1e-20), np.inf)
     return FrameTerms(cost, colour, area)
@@ -164,7 +167,8 @@ def solve_window(costs: np.ndarray, colours: np.ndarray, edges: np.ndarray, weig
         out[t] = weights.temporal * (la[t] != lb[t])
         s = ~t
         rows = colour_row[e[s]]
-        d = np.linalg.norm(flat_colours[rows, la[s]] - flat_colours[rows, lb[s]], axis=1)
+        diff = flat_colours[rows, la[s]] - flat_colours[rows, lb[s]]
+        d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
         out[s] = weights.smoothness * np.minimum(d, weights.truncation) * (la[s] != lb[s])
         return out
 
@@ -181,9 +185,11 @@ def solve_window(costs: np.ndarray, colours: np.ndarray, edges: np.ndarray, weig
 
 def solve_take(frame_terms_at: Callable[[int], FrameTerms], frames: int, edges: np.ndarray, weights: Weights,
                window: int, method: Literal["expansion", "argmin"] = "expansion", temporal: bool = True,
-               max_sweeps: int = 6, progress: Callable[[int, int], None] | None = None) -> TakeSelection:
+               max_sweeps: int = 6, progress: Callable[[int, int], None] | None = None,
+               on_window: Callable[[int, np.ndarray], None] | None = None) -> TakeSelection:
     """Labels for every frame of a take, window by window (memory of window + 1 frames).
-    frame_terms_at(t) computes frame t's terms; method argmin: the best camera per triangle (no smoothness)."""
+    frame_terms_at(t) computes frame t's terms; method argmin: the best camera per triangle (no smoothness).
+    on_window(first, labels (W, F)) receives each window's labels as soon as they are final."""
     labels = np.full((frames, 0), -1, np.int8)
     history, truncated, unseen = [], 0, 0
     totals = {"data": 0.0, "smoothness": 0.0, "temporal": 0.0}
@@ -213,6 +219,8 @@ def solve_take(frame_terms_at: Callable[[int], FrameTerms], frames: int, edges: 
         totals["smoothness"] += smooth
         totals["temporal"] += temp
         out.append(lab[1:] if carry is not None else lab)
+        if on_window:
+            on_window(start, out[-1])
         carry, carry_labels = terms[-1], lab[-1]
         if progress:
             progress(stop, frames)

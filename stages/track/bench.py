@@ -2,7 +2,7 @@
 solve on 2 cores for landmarks-only and the full objective (E_img), against the camera count (6, 12 and
 32: the studio preset's). The 32-camera case cycles the preset's cameras, so the cost of 32 views is
 measured on real frames. FACESTUDIO_BENCH_STORE reuses a store that has the preset's stages up to
-landmarks (default: a fresh temporary one)."""
+facemodel and landmarks (default: a fresh temporary one)."""
 
 from __future__ import annotations
 
@@ -44,8 +44,10 @@ def track_benchmarks() -> list[Result]:
     with tempfile.TemporaryDirectory(prefix="fs-bench-track-") as tmp:
         store = Path(os.environ.get("FACESTUDIO_BENCH_STORE", Path(tmp) / "store"))
         with Engine(dataset, ArtifactStore(store)) as engine:
-            _, states = engine.run(until="landmarks", executor=make_executor("local", 2, None))
-            keys = {s.stage: s.key for s in states}
+            keys = {}
+            for until in ("facemodel", "landmarks"):
+                _, states = engine.run(until=until, executor=make_executor("local", 2, None))
+                keys.update({s.stage: s.key for s in states})
             folder = {stage: engine.store.artifact_dir(stage, key) for stage, key in keys.items()}
             session = Session.load(folder["capture"])
             all_cameras = read_cameras_json(folder["calibrate"] / "cameras.json", session.cameras)

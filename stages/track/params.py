@@ -17,7 +17,8 @@ class TrackParams(BaseModel):
     max_gap: int = Field(3, ge=0, description="untracked frames bridged by interpolation (flagged), at most")
     objective: Literal["full", "landmarks"] = Field(
         "full", description="full: E_img + landmarks + prior (Eq. 4); landmarks: without E_img")
-    image_weight: float = Field(4.0, ge=0, description="E_img: px^2 cost of one observation at a residual of image_sigma")
+    image_weight: float = Field(
+        1.0, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a chi-square)")
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
     image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
     image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")

@@ -82,11 +82,12 @@ def _normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray) -> tuple[np.n
 def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
               points: np.ndarray, confidence: np.ndarray, pose6: np.ndarray, b: np.ndarray, gamma: float = 1.0,
               huber_px: float = 3.0, iterations: int = 20, tolerance: float = 1e-7,
-              rigid_only: bool = False, photometric: PhotometricTerm | None = None) -> FrameFit:
+              rigid_only: bool = False, photometric: PhotometricTerm | None = None, landmark_scale: float = 1.0) -> FrameFit:
     """Fit one frame: points (C, 68, 2), confidence (C, 68); pose6, b the start; spread (K,) the
     components' standard deviations. rigid_only: the pose alone, b held (the initial registration).
-    photometric: E_img with its references set (photometric.py), added to the landmark and prior terms."""
-    weights = np.where(np.isfinite(points).all(axis=-1), confidence, 0.0)
+    photometric: E_img with its references set (photometric.py), added to the landmark and prior terms.
+    landmark_scale multiplies the landmark term (1 / the landmarks' noise variance, in refine_photometric)."""
+    weights = landmark_scale * np.where(np.isfinite(points).all(axis=-1), confidence, 0.0)
     K = len(b)
     free = np.arange(6) if rigid_only else np.arange(6 + K)
     prior = np.zeros(6 + K)
@@ -144,18 +145,21 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
 def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, faces: np.ndarray,
                        landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, fit: FrameFit,
                        term: PhotometricTerm, gamma: float, huber_px: float, iterations: int, image_tolerance: float,
-                       blurs_px: tuple[float, ...], rounds: int) -> FrameFit:
+                       blurs_px: tuple[float, ...], rounds: int, min_noise_px: float = 0.5) -> FrameFit:
     """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine)
     `rounds` alternations of the references (gains, appearances) and a Levenberg-Marquardt solve, which
     stops at a relative decrease of image_tolerance (image noise makes the last digits meaningless)."""
     total_iterations = fit.iterations
+    # the landmark term as a chi-square: divided by the landmarks' noise variance, estimated from the landmark
+    # fit's residual (at least min_noise_px), so that E_img counts for more where the landmarks are poor
+    scale = 1.0 / max(fit.rmse_px, min_noise_px) ** 2
     term.set_visibility(posed_mesh(x0, basis, fit.pose6, fit.b), faces)  # moves of a millimetre or two do not change it
     for blur in blurs_px:
         term.set_blur(blur)
         for _ in range(rounds):
             term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b, term.samples))
-            fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma, huber_px,
-                            iterations, image_tolerance, photometric=term)
+            fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma * scale,
+                            huber_px, iterations, image_tolerance, photometric=term, landmark_scale=scale)
             total_iterations += fit.iterations
     fit.iterations = total_iterations
     return fit

@@ -22,6 +22,8 @@ def run_chunk(ctx, chunk):
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(f"{value ** ctx.params['power']}\n")
         ctx.log.info("item %s -> %s", item.id, value ** ctx.params["power"])
+    if any(i.id.endswith(os.environ.get("TOY_FAIL_ITEM", "~")) for i in chunk):
+        raise RuntimeError("toy chunk failure")
     if marker and any(i.id.endswith(os.environ.get("TOY_SLOW_ITEM", "~")) for i in chunk):
         Path(marker).write_text("in chunk\n")
         time.sleep(60)

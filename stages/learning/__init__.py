@@ -1,0 +1,1 @@
+"""learning: what the neural stages (vae, animation) share: the trainer (logging, checkpoints, resume, determinism)."""

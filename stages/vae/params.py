@@ -1,0 +1,28 @@
+"""The vae stage's params: the network's size, the loss weights, the split, the training run."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class VAEParams(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    latent: int = Field(128, ge=2, description="latent size (the paper: 1024)")
+    width: int = Field(32, ge=4, description="channels of the first convolution; doubled per halving, at most 8x")
+    l1_weight: float = Field(1.0, ge=0, description="L1 texture loss")
+    adversarial_weight: float = Field(0.01, ge=0, description="adversarial texture loss (the generator's side)")
+    geometry_weight: float = Field(1.0, ge=0, description="MSE of the normalised PCA weights")
+    kl_weight: float = Field(1e-4, ge=0, description="KL divergence to the unit Gaussian prior")
+    adversarial: bool = Field(True, description="train the texture discriminator alongside (false: L1 + MSE + KL only)")
+    block_frames: int = Field(25, ge=2, description="the split's blocks: this many consecutive frames")
+    heldout_every: int = Field(5, ge=2, description="every n-th block of each take is held out (validation and test)")
+    epochs: int = Field(60, ge=1, description="epochs at most")
+    batch_size: int = Field(16, ge=1)
+    learning_rate: float = Field(1e-3, gt=0)
+    patience: int = Field(12, ge=1, description="early stopping: epochs without a better held-out loss")
+    seed: int = Field(0)
+    threads: int = Field(2, ge=1, description="torch threads")
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: CUDA where there is one")
+    samples: int = Field(6, ge=1, description="held-out frames in the report's reconstruction grid")
