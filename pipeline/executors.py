@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import json
 import logging
+import multiprocessing
 import os
 import shutil
 import time
@@ -134,7 +135,10 @@ class LocalExecutor:
 
     def run(self, tasks: list[ChunkTask], on_done: Done) -> None:
         if self.pool is None:
-            self.pool = ProcessPoolExecutor(max_workers=self.workers)
+            # forkserver, not fork: a worker forked from the engine inherits the locks of threads it does not
+            # inherit (OpenCV's and the BLAS pools, used by the stages that ran in the engine's process), and
+            # the first parallel OpenCV call in the worker then waits on them forever
+            self.pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("forkserver"))
         # Keep a bounded window in flight so a failure stops the stage quickly.
         pending, queue = set(), list(reversed(tasks))
         try:

@@ -43,6 +43,7 @@ def run(ctx: StageContext) -> None:
     if not np.isfinite(data.weights).all():
         raise UserError("roi: track's weights hold NaN for a textured frame")
     data.save(ctx.out_dir, textures.size)
+    u0, v0, u1, v1 = model.roi
     ctx.metrics.update({"frames": len(crops), "size": p.size, "takes": len(textures.takes),
-                        "roi_texels": int(round((model.roi[2] - model.roi[0]) * (model.roi[3] - model.roi[1]) * textures.size**2))})
+                        "roi_texels": int(round((u1 - u0) * (v1 - v0) * textures.size**2))})
     write_report(ctx, data, textures, model, p)
