@@ -172,16 +172,20 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     rec = tmp_path / "recording"
     facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
     spec, store = rec / "dataset.yaml", tmp_path / "store"
-    first = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
-    assert first["ok"]
+    def run(until: str) -> dict:
+        return json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", until, "--json").stdout)
+
+    first = run("track")
+    assert first["ok"] and run("annotations")["ok"]  # annotations is not on track's path
     eaf = rec / "annotations" / "speech01.eaf"
     text = eaf.read_text()
     first_label = text.split("<ANNOTATION_VALUE>")[1].split("<")[0]
     fixed = "a" if first_label != "a" else "E"
     eaf.write_text(text.replace(f"<ANNOTATION_VALUE>{first_label}<", f"<ANNOTATION_VALUE>{fixed}<", 1))
     assert _status(spec, store) == {**ALL_CACHED, "annotations": "stale"}
-    second = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
+    second = run("annotations")
     assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"annotations"}
+    assert {k for k, v in run("track")["stages"].items() if v["state"] == "ran"} == set()
     art = store / "annotations" / second["stages"]["annotations"]["key"]
     manifest = json.loads((art / "manifest.json").read_text())
     assert manifest["metrics"]["changes_since_previous"] == 1
@@ -189,7 +193,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     change = next(b for b in rows if b.get("title", "").startswith("changes since"))["rows"][0]
     assert change["take"] == "speech01" and change["change"] == "relabelled"
     eaf.write_text(eaf.read_text().replace("<TIME_ORDER>", "<!-- checked by QA -->\n    <TIME_ORDER>", 1))
-    third = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
+    third = run("annotations")
     assert third["stages"]["annotations"]["state"] == "ran"
     assert third["stages"]["annotations"]["digest"] == second["stages"]["annotations"]["digest"]
     assert _status(spec, store) == ALL_CACHED
@@ -199,7 +203,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     points[30] += (1.5, -0.5)
     write_pts(pts, points)
     assert _status(spec, store) == {**ALL_CACHED, "landmark_predictor": "stale", "landmarks": "stale", "track": "stale"}
-    fourth = json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", "track", "--json").stdout)
+    fourth = run("track")
     assert {k for k, v in fourth["stages"].items() if v["state"] == "ran"} == {"landmark_predictor", "landmarks", "track"}
     assert fourth["stages"]["landmarks"]["chunks_reused"] == 0  # a new predictor: every chunk again
     lines = pts.read_text().splitlines()

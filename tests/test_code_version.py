@@ -95,21 +95,21 @@ def test_editing_an_imported_module_changes_exactly_its_importers(project_copy):
         f.write("\n# edited\n")
     after = _versions(stages)
     changed = {n for n in stages if before[n] != after[n]}
-    assert changed == {"capture", "calibrate", "landmarks", "track"}  # those that score against the ground truth
+    assert changed == {"capture", "calibrate", "landmarks", "track", "texture"}  # those that score against the ground truth
 
 
 def test_editing_a_module_two_imports_deep_changes_the_stage(project_copy):
     root, stages = project_copy
     before = _versions(stages)
     # calibration.intrinsics is imported by calibration.solve and calibration.rig, which calibrate imports,
-    # and track imports calibration.rig (world_alignment); the posing module only track imports
+    # and track imports calibration.rig (world_alignment); the posing module only track and texture import
     with open(root / "calibration" / "intrinsics.py", "a") as f:
         f.write("\n# edited\n")
     after = _versions(stages)
     assert {n for n in stages if before[n] != after[n]} == {"calibrate", "track"}
     with open(root / "stages" / "facemodel" / "posing.py", "a") as f:
         f.write("\n# edited\n")
-    assert {n for n in stages if after[n] != _versions(stages)[n]} == {"track"}
+    assert {n for n in stages if after[n] != _versions(stages)[n]} == {"track", "texture"}
 
 
 def test_editing_a_module_no_stage_imports_changes_nothing(project_copy):

@@ -40,7 +40,7 @@ def test_a_misspelt_backend_fails_at_load_with_exit_2_and_its_line(tmp_path):
     ({"calibrate": {"refine_intrinsics": "yes please"}}, "refine_intrinsics", "valid boolean"),
     ({"annotations": {"alphabet": "arpabet"}}, "arpabet", "'disc', 'sampa' or 'ipa'"),
     ({"annotations": {"prefer": ["eaf", "docx"]}}, "docx", "annotations.prefer.1"),
-    ({"facemodel": {"roi": [0.5, 0.1, 0.2, 0.9]}}, "roi", "must be [u0, v0, u1, v1]"),
+    ({"facemodel": {"roi": [0.5, 0.1, 0.2, 0.9]}}, "    roi:", "must be [u0, v0, u1, v1]"),  # not the roi stage's line
     ({"facemodel": {"components": 0}}, "components", "greater than or equal to 1"),
     ({"capture": {"mode": "synthetic", "synthetic": {"studio": {"rings": [{"elevation_deg": "high"}]}}}},
      "elevation_deg", "capture.synthetic.studio.rings.0.elevation_deg"),
