@@ -67,17 +67,12 @@ class Camera:
         """World points (N, 3) to distorted pixels (N, 2); with jacobian, also d(pixels)/d(points) (N, 2, 3)."""
         # into the camera frame first: projectPoints with a zero pose needs no rvec (a Rodrigues conversion per call)
         cam = np.asarray(points, dtype=np.float64).reshape(-1, 3) @ self.R.T + self.t
-        px = cv2.projectPoints(cam.reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)[0].reshape(-1, 2)
+        px, J = cv2.projectPoints(cam.reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)
         if not jacobian:
-            return px
-        J_cam = self._jacobian_camera(cam)
-        return px, J_cam @ self.R
-
-    def _jacobian_camera(self, cam: np.ndarray) -> np.ndarray:
-        """d(pixel)/d(camera-frame point), exact: with a zero pose, projectPoints' derivative with respect to
-        its translation is the derivative with respect to the point."""
-        _, J = cv2.projectPoints(cam.reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)
-        return J[:, 3:6].reshape(len(cam), 2, 3)
+            return px.reshape(-1, 2)
+        # with a zero pose, the derivative with respect to projectPoints' translation is that with respect to the
+        # camera-frame point: exact, from the same call
+        return px.reshape(-1, 2), J[:, 3:6].reshape(len(cam), 2, 3) @ self.R
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) to unit viewing rays in the camera frame (N, 3)."""
