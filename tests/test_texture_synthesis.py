@@ -11,9 +11,9 @@ from scipy.spatial import Delaunay
 
 from calibration.camera import Camera
 from stages.capture.studio import look_at
+from stages.imaging import sample_bilinear
 from stages.texture.synthesis import (
     TexelMap,
-    sample_bilinear,
     seam_error,
     seam_levelling,
     synthesize,

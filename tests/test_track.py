@@ -189,7 +189,7 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
     session = Session.load(capture)
     cameras = read_cameras_json(tiny.artifact("calibrate") / "cameras.json", session.cameras)
     model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
-    spread = model.singular_values[:15] / np.sqrt(len(model.target_names))
+    spread = model.spread
     take, frames = "speech01", np.arange(16, 32)
     lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
     gt = ground_truth(capture)

@@ -34,6 +34,11 @@ class FaceModel:
         energy = self.singular_values**2
         return np.cumsum(energy) / energy.sum()
 
+    @property
+    def spread(self) -> np.ndarray:
+        """Each component's standard deviation over the face rig's targets (K,): the scale of the tracker's prior."""
+        return self.singular_values[:len(self.basis)] / np.sqrt(len(self.target_names))
+
     def save(self, path: Path) -> None:
         np.savez(path, x0=self.x0, basis=self.basis, singular_values=self.singular_values, faces=self.faces,
                  uvs=self.uvs, landmarks=self.landmarks, roi=np.array(self.roi), target_names=np.array(self.target_names))

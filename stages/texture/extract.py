@@ -11,6 +11,7 @@ import numpy as np
 
 from calibration.camera import Camera
 from stages.facemodel.posing import posed_mesh
+from stages.imaging import fit_gains
 from stages.mesh_geometry import face_normals, vertex_normals
 from stages.visibility import camera_view
 
@@ -46,19 +47,9 @@ def facing_triangles(cameras: list[Camera], world: np.ndarray, faces: np.ndarray
 
 def camera_gains(colours: np.ndarray, rounds: int = 5) -> np.ndarray:
     """Per camera and channel (C, 3), the gains that best explain vertex colours (C, N, 3) (NaN: unseen) as
-    gain x a common appearance per vertex; normalised to a geometric mean of 1 over the cameras."""
+    gain x a common appearance per vertex, from the vertices two or more cameras see (stages/imaging.py)."""
     seen = np.isfinite(colours[..., 0])
-    shared = seen.sum(axis=0) >= 2
-    w = (seen & shared[None]).astype(float)[..., None]
-    x = np.nan_to_num(colours)
-    gain = np.ones((colours.shape[0], 3))
-    for _ in range(rounds):
-        appearance = (w * x / gain[:, None]).sum(0) / np.maximum(w.sum(0), 1e-12)
-        gain = (w * x * appearance).sum(1) / np.maximum((w * appearance**2).sum(1), 1e-12)
-        used = w[..., 0].sum(1) > 0
-        gain[~used] = 1.0
-        gain /= np.exp(np.log(gain[used]).mean(axis=0))
-    return gain
+    return fit_gains(colours, (seen & (seen.sum(axis=0) >= 2)).astype(float), rounds)[0]
 
 
 @dataclass
@@ -131,19 +122,16 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
             world, images = window_images.pop(k)
             t = frames[k]
             frame_labels = labels[k - first].astype(np.int64)
-            colours = vertex_colours(world, cameras, images, visible_vertices(cameras, world, faces, images, p.min_cos))
-            colours = colours / gains[:, None, :]
-            corrections = seam_levelling(faces, frame_labels, colours, p.seam_smoothness) if p.seam_levelling else None
-            before.append(seam_error(faces, frame_labels, colours))
-            after.append(seam_error(faces, frame_labels, colours, corrections))
-            texture, filled = synthesize(texmap, world, faces, frame_labels, cameras, images, gains, corrections)
-            texture, filled_after, missing = fill_unseen(texture, filled, region)
+            texture, filled, missing, (seam_before, seam_after) = texture_frame(
+                cameras, world, faces, texmap, region, frame_labels, images, gains, p, seam_errors=True)
+            before.append(seam_before)
+            after.append(seam_after)
             unfilled.append(missing)
             if eye_texels is not None:
                 eyes[t] = float(texture[eye_texels].mean())
             full_labels = np.full(len(full_faces), -1, np.int64)
             full_labels[active] = frame_labels
-            write(int(t), texture, filled_after, full_labels)
+            write(int(t), texture, filled, full_labels)
         window_images.clear()  # the carried frame is textured already
         seconds["synthesis"] += time.perf_counter() - t0
 
@@ -164,6 +152,24 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
         seconds["heldout"] = time.perf_counter() - t0
     return TakeTextures(selection, gains, float(np.nanmean(before)), float(np.nanmean(after)),
                         float(np.mean(unfilled)), seconds, evaluation, eyes, heldout_views, len(faces))
+
+
+def texture_frame(cameras: list[Camera], world: np.ndarray, faces: np.ndarray, texmap: TexelMap, region: np.ndarray,
+                  labels: np.ndarray, images: Images, gains: np.ndarray, p: TextureParams, seam_errors: bool = False):
+    """One frame's texture from its labels: seam levelling (when the params ask for it), synthesis, holes in
+    `region` filled. Returns the texture, its filled mask, the fraction of the region filled from neighbours,
+    and with seam_errors the seam error before and after levelling (else None)."""
+    colours = corrections = errors = None
+    if p.seam_levelling or seam_errors:
+        visible = visible_vertices(cameras, world, faces, images, p.min_cos)
+        colours = vertex_colours(world, cameras, images, visible) / gains[:, None, :]
+    if p.seam_levelling:
+        corrections = seam_levelling(faces, labels, colours, p.seam_smoothness)
+    if seam_errors:
+        errors = (seam_error(faces, labels, colours), seam_error(faces, labels, colours, corrections))
+    texture, filled = synthesize(texmap, world, faces, labels, cameras, images, gains, corrections)
+    texture, filled, missing = fill_unseen(texture, filled, region)
+    return texture, filled, missing, errors
 
 
 def psnr_db(rendered: np.ndarray, real: np.ndarray, mask: np.ndarray) -> float:
@@ -193,12 +199,7 @@ def _heldout(cameras, x0, basis, faces, texmap, region, pose, b, frames, terms, 
             labels = selection.labels[k].astype(np.int64)
             sources = list(images)
             sources[heldout] = None  # the held-out camera textures nothing
-            corrections = None
-            if p.seam_levelling:
-                colours = vertex_colours(world, cameras, sources, visible_vertices(cameras, world, faces, sources, p.min_cos))
-                corrections = seam_levelling(faces, labels, colours / gains[:, None, :], p.seam_smoothness)
-            texture, filled = synthesize(texmap, world, faces, labels, cameras, sources, gains, corrections)
-            texture, filled, _ = fill_unseen(texture, filled, region)
+            texture, filled, _, _ = texture_frame(cameras, world, faces, texmap, region, labels, sources, gains, p)
             rendered, mask = render(cameras[heldout], t, texture, filled)
             rendered = np.clip(rendered * gains[heldout], 0, 1)
             scores.append(psnr_db(rendered, images[heldout], mask))

@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from calibration.camera import Camera
+from stages.imaging import sample_bilinear
 from stages.mesh_geometry import face_normals
 from stages.visibility import camera_view
 
@@ -52,13 +53,9 @@ class FrameTerms:
 
 
 def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: np.ndarray, world: np.ndarray,
-                faces: np.ndarray, edge_vertices: np.ndarray, data_term: Literal["area", "gmi"], min_cos: float,
-                excluded: np.ndarray | None = None, sample: Callable | None = None) -> FrameTerms:
+                faces: np.ndarray, edge_vertices: np.ndarray, data_term: Literal["area", "gmi"], min_cos: float) -> FrameTerms:
     """The terms of one frame: world (N, 3) the posed mesh, images (H, W, 3) float32 per camera (None: missing),
-    gains (C, 3), excluded (C,) cameras left out (held out). sample(image, px) -> (M, 3) bilinear."""
-    from .synthesis import sample_bilinear
-
-    sample = sample or sample_bilinear
+    gains (C, 3)."""
     C, F = len(cameras), len(faces)
     normals = face_normals(world, faces)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
@@ -67,7 +64,7 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
     area = np.zeros((F, C))
     colour = np.zeros((len(edge_vertices), C, 3), np.float32)
     for c, cam in enumerate(cameras):
-        if images[c] is None or (excluded is not None and excluded[c]):
+        if images[c] is None:
             continue
         px = cam.project(world)
         p0, p1, p2 = px[faces[:, 0]], px[faces[:, 1]], px[faces[:, 2]]
@@ -86,8 +83,8 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
             grey = images[c].mean(axis=2)
             gy, gx = np.gradient(grey)
             magnitude = np.sqrt(gx**2 + gy**2)[..., None].repeat(3, axis=2)
-            quality[ok, c] *= sample(magnitude, view.px[ok])[:, 0] + 1e-3
-        colour[:, c] = sample(images[c], 0.5 * (px[edge_vertices[:, 0]] + px[edge_vertices[:, 1]])) / gains[c]
+            quality[ok, c] *= sample_bilinear(magnitude, view.px[ok])[:, 0] + 1e-3
+        colour[:, c] = sample_bilinear(images[c], 0.5 * (px[edge_vertices[:, 0]] + px[edge_vertices[:, 1]])) / gains[c]
     best = quality.max(axis=1, keepdims=True)
     cost = np.where(quality > 0, 1.0 - quality / np.maximum(best, 1e-20), np.inf)
     return FrameTerms(cost, colour, area)

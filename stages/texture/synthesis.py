@@ -41,6 +41,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from calibration.camera import Camera
+from stages.imaging import sample_bilinear
 
 _INSIDE_TOL = 1e-10        # barycentric slack: texel centres on a shared edge count as inside (ties: either triangle)
 _DEGENERATE_AREA = 1e-9    # twice the UV area, in texel units squared, below which a triangle is skipped
@@ -140,25 +141,6 @@ def texel_map(uvs: np.ndarray, faces: np.ndarray, size: int, *, dilation: float 
     order = np.argsort(key)
     key, face, bary = key[order], face[order], bary[order]
     return TexelMap(size=size, rows=key // size, cols=key % size, face=face.astype(np.int64), bary=bary)
-
-
-def sample_bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """Bilinear samples (M, 3) float32 of image (H, W, 3) at pixels px (M, 2) (x, y; pixel centres at integers),
-    clamped at the border; NaN where px is not finite. Float weights, unlike cv2.remap's 5-bit fixed point."""
-    image = np.asarray(image, dtype=np.float32)
-    h, w = image.shape[:2]
-    px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
-    ok = np.isfinite(px).all(axis=1)
-    x = np.clip(np.where(ok, px[:, 0], 0.0), 0, w - 1)
-    y = np.clip(np.where(ok, px[:, 1], 0.0), 0, h - 1)
-    x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    fx, fy = (x - x0).astype(np.float32)[:, None], (y - y0).astype(np.float32)[:, None]
-    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
-    out = top * (1 - fy) + bottom * fy
-    out[~ok] = np.nan
-    return out
 
 
 def vertex_colours(vertices: np.ndarray, cameras: list[Camera], images: list[np.ndarray | None],

@@ -42,7 +42,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     session = Session.load(capture.path)
     cameras = read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"), session.cameras)
     model = FaceModel.load(ctx.inputs["facemodel"].file("model.npz"))
-    spread = model.singular_values[:len(model.basis)] / np.sqrt(len(model.target_names))
+    spread = model.spread
     take = chunk[0].group
     frames = np.array([int(i.id.rsplit("/", 1)[1]) for i in chunk])
     lm = LandmarksArtifact.load(ctx.inputs["landmarks"].path).take(take)

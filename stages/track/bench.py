@@ -52,7 +52,7 @@ def track_benchmarks() -> list[Result]:
             session = Session.load(folder["capture"])
             all_cameras = read_cameras_json(folder["calibrate"] / "cameras.json", session.cameras)
             model = FaceModel.load(folder["facemodel"] / "model.npz")
-            spread = model.singular_values[:len(model.basis)] / np.sqrt(len(model.target_names))
+            spread = model.spread
             take = next(iter(session.takes))
             frames = np.arange(min(16, session.takes[take]))
             lm = LandmarksArtifact.load(folder["landmarks"]).take(take)

@@ -17,31 +17,20 @@ import cv2
 import numpy as np
 
 from calibration.camera import Camera
+from stages.imaging import fit_gains, sample_bilinear
 from stages.mesh_geometry import vertex_normals
 from stages.visibility import camera_view
 
 
 def image_planes(gray: np.ndarray, sigma: float) -> np.ndarray:
-    """(H, W, 3) float32: the grey image in [0, 1] blurred by sigma (px), and its x and y derivatives."""
+    """(H, W, 3) float64: the grey image in [0, 1] blurred by sigma (px), and its x and y derivatives (float64, so
+    that samples and their differences keep the precision the Jacobian's checks and the solver's steps need)."""
     image = gray.astype(np.float32) / 255.0
     if sigma > 0:
         image = cv2.GaussianBlur(image, (0, 0), sigma)
     dx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
     dy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-    return np.dstack([image, dx, dy])
-
-
-def sample(planes: np.ndarray, px: np.ndarray) -> np.ndarray:
-    """Bilinear samples (P, 3) of the planes at pixels px (P, 2), clamped at the border. In numpy, not
-    cv2.remap, whose fixed-point weights move in steps of 1/32 px: the solver needs a continuous cost."""
-    h, w = planes.shape[:2]
-    x = np.clip(px[:, 0], 0, w - 1.000001)
-    y = np.clip(px[:, 1], 0, h - 1.000001)
-    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    top = planes[y0, x0] * (1 - fx) + planes[y0, x0 + 1] * fx
-    bottom = planes[y0 + 1, x0] * (1 - fx) + planes[y0 + 1, x0 + 1] * fx
-    return top * (1 - fy) + bottom * fy
+    return np.dstack([image, dx, dy]).astype(np.float64)
 
 
 def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction: float = 0.1) -> np.ndarray:
@@ -97,21 +86,14 @@ class PhotometricTerm:
                 px, J_px[c] = cam.project(world_samples, jacobian=True)
             else:
                 px = cam.project(world_samples)
-            values[c] = sample(self.planes[c], px)
+            values[c] = sample_bilinear(self.planes[c], px)
         return values, J_px
 
     def set_reference(self, world_samples: np.ndarray, rounds: int = 3) -> None:
         """Gains and appearances that best explain the samples at this geometry (alternating closed forms)."""
         values, _ = self._grey(world_samples, False)
-        grey, w = values[..., 0], self.visible
-        gain = np.ones(len(self.cameras)) if self.gain is None else self.gain
-        for _ in range(rounds):
-            appearance = (w * grey / gain[:, None]).sum(0) / np.maximum(w.sum(0), 1e-12)
-            used = w.sum(1) > 0
-            gain = np.where(used, (w * grey * appearance).sum(1) / np.maximum((w * appearance**2).sum(1), 1e-12), 1.0)
-            gain = gain / np.exp(np.log(gain[used]).mean()) if used.any() else gain
-        self.gain = gain
-        self.appearance = (w * grey / gain[:, None]).sum(0) / np.maximum(w.sum(0), 1e-12)
+        gain, appearance = fit_gains(values[..., :1], self.visible, rounds, self.gain)
+        self.gain, self.appearance = gain[:, 0], appearance[:, 0]
 
     def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
         """(r (C*P, 1), J (C*P, 1, D) or None, w (C*P,)): residuals in units of sigma, and each one's weight."""
