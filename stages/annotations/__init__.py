@@ -9,7 +9,6 @@ Artifact: sequences.json. The report holds the label timelines and the diff agai
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +34,8 @@ def run(ctx: StageContext) -> None:
     from stages.capture.session import Session
     from stages.labels import load_label_table
 
-    from .importer import TierSettings, build_sequences, check_file, diff_sequences, sequence_json
+    from .artifact import LabelledTakes, TakeLabels
+    from .importer import TierSettings, build_sequences, check_file, diff_sequences
     from .params import AnnotationsParams
     from .report import write_report
 
@@ -49,7 +49,7 @@ def run(ctx: StageContext) -> None:
     if unknown:
         raise UserError(f"{files[unknown[0]][0]}: no take {unknown[0]!r} in this recording (takes: {', '.join(takes)})")
     rank = {ext.lower(): i for i, ext in enumerate(p.prefer)}
-    out: dict[str, dict] = {}
+    out: dict[str, TakeLabels] = {}
     problems = []
     for take, frames in takes.items():
         candidates = sorted(files.get(take, []), key=lambda f: rank.get(f.suffix.lower().lstrip("."), len(rank)))
@@ -67,22 +67,21 @@ def run(ctx: StageContext) -> None:
         if found:
             continue
         sequences, labels = build_sequences(take, af, table, settings, fps, frames)
-        out[take] = {"file": candidates[0].name, "frames": frames, "labels": labels.tolist(),
-                     "sequences": [sequence_json(q) for q in sequences]}
+        out[take] = TakeLabels(candidates[0].name, frames, labels, tuple(sequences))
         ctx.log.info("%s: %d sequences from %s", take, len(sequences), candidates[0].name)
     if problems:
         listing = "\n  ".join(str(x) for x in problems[:20])
         more = f"\n  ... and {len(problems) - 20} more" if len(problems) > 20 else ""
         raise UserError(f"{len(problems)} annotation problems:\n  {listing}{more}")
-    (ctx.out_dir / "sequences.json").write_text(json.dumps({"fps": fps, "labels": table.labels, "takes": out}, indent=1))
+    result = LabelledTakes(fps, tuple(table.labels), out)
+    result.save(ctx.out_dir)
     ctx.metrics.update({
-        "sequences": sum(len(t["sequences"]) for t in out.values()),
-        "labels": sum(len(q["segments"]) for t in out.values() for q in t["sequences"]),
-        "frames_labelled": int(sum(np.count_nonzero(np.asarray(t["labels"]) >= 0) for t in out.values())),
+        "sequences": len(result.sequences),
+        "labels": sum(len(q.segments) for q in result.sequences),
+        "frames_labelled": int(sum(np.count_nonzero(t.labels >= 0) for t in out.values())),
         "takes_annotated": len(out)})
     diff = None
     if ctx.previous is not None:
-        before = json.loads(ctx.previous.file("sequences.json").read_text())["takes"]
-        diff = diff_sequences(before, out)
+        diff = diff_sequences(LabelledTakes.load(ctx.previous.path).to_json(), result.to_json())
         ctx.metrics["changes_since_previous"] = len(diff)
-    write_report(ctx, out, table.labels, fps, diff)
+    write_report(ctx, result.to_json(), table.labels, fps, diff)

@@ -27,7 +27,7 @@ from torch.optim import Optimizer
 CHECKPOINT = Path("checkpoints") / "last.pt"
 FINISHED = ("converged", "early_stopping", "max_epochs")
 # the settings that change what a run computes: a checkpoint made with others is not resumed
-RESUME_KEYS = ("seed", "batch_size", "learning_rate")
+RESUME_KEYS = ("seed", "batch_size", "learning_rate", "lr_decay", "drop_last")
 
 
 @dataclass
@@ -35,6 +35,11 @@ class TrainConfig:
     epochs: int = 100
     batch_size: int = 16
     learning_rate: float = 1e-3
+    # exponential decay per epoch: epoch e (from 1) trains at learning_rate * lr_decay ** (e - 1); set from the
+    # epoch number, so a resumed run needs no scheduler state
+    lr_decay: float = 1.0
+    # leave out a last batch shorter than batch_size (a batch-norm net cannot train on a batch of one)
+    drop_last: bool = False
     seed: int = 0
     patience: int = 10  # early stopping on the validation loss (epochs without improvement)
     checkpoint_every: int = 5  # epochs
@@ -47,6 +52,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.epochs < 1 or self.batch_size < 1 or self.patience < 1 or self.checkpoint_every < 1 or self.threads < 1:
             raise ValueError(f"train settings must be >= 1: {self}")
+        if not 0 < self.lr_decay <= 1:
+            raise ValueError(f"lr_decay must be in (0, 1], not {self.lr_decay}")
 
 
 class Task(Protocol):
@@ -66,7 +73,7 @@ class Task(Protocol):
 @dataclass
 class TrainResult:
     models: dict[str, nn.Module]  # the best-validation weights loaded
-    history: list[dict]  # per epoch: {"epoch", "train": {loss: mean}, "val": {loss: mean}, "seconds"}
+    history: list[dict]  # per epoch: {"epoch", "train": {loss: mean}, "val": {loss: mean}, "seconds", "lr"}
     best_epoch: int  # 0: no epoch finished (diverged in the first): the initial weights
     epochs_run: int  # epochs in the history, those of earlier (resumed) calls included
     stopped: str  # converged | early_stopping | max_epochs | diverged
@@ -104,11 +111,13 @@ def seed_everything(seed: int) -> None:
 
 
 def batches(data: tuple[Tensor, ...], size: int, generator: torch.Generator | None,
-            device: torch.device) -> Iterator[tuple[Tensor, ...]]:
-    """Batches of `size` (the last one may be short): a permutation drawn with `generator`, or in order."""
+            device: torch.device, drop_last: bool = False) -> Iterator[tuple[Tensor, ...]]:
+    """Batches of `size` (the last one may be short, or left out with drop_last): a permutation drawn with
+    `generator`, or in order."""
     n = len(data[0])
     order = torch.randperm(n, generator=generator) if generator is not None else torch.arange(n)
-    for start in range(0, n, size):
+    stop = n - n % size if drop_last and n >= size else n
+    for start in range(0, stop, size):
         idx = order[start:start + size]
         yield tuple(t[idx].to(device) for t in data)
 
@@ -247,15 +256,18 @@ def _train(task: Task, train_data: tuple[Tensor, ...], val_data: tuple[Tensor, .
         log(f"resuming from {path} at epoch {state.epoch}")
     for m in models.values():
         m.train()
-    n_train = len(train_data[0])
     val_name = "val" if val_data is not None else "val (on the training data)"
     for epoch in range(state.epoch + 1, config.epochs + 1):
         t0 = time.perf_counter()
         seed_everything(derived_seed(config.seed, epoch, 0))  # sampling, dropout, a task's own numpy draws
         order = torch.Generator().manual_seed(derived_seed(config.seed, epoch, 1))
+        for optimiser in optimisers.values():
+            for group in optimiser.param_groups:
+                group["lr"] = config.learning_rate * config.lr_decay ** (epoch - 1)
         sums: dict[str, float] = {}
+        rows = 0
         bad: str | None = None
-        for i, batch in enumerate(batches(train_data, config.batch_size, order, device)):
+        for i, batch in enumerate(batches(train_data, config.batch_size, order, device, config.drop_last)):
             losses = task.train_step(models, optimisers, batch)
             bad = next((f"{k} = {v}" for k, v in losses.items() if not math.isfinite(v)), None)
             if bad:
@@ -263,6 +275,7 @@ def _train(task: Task, train_data: tuple[Tensor, ...], val_data: tuple[Tensor, .
                 break
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v) * len(batch[0])
+            rows += len(batch[0])
         val = _evaluate(task, models, val_data if val_data is not None else train_data, config.batch_size, device) \
             if not bad else {}
         if not bad and not math.isfinite(val["total"]):
@@ -272,14 +285,15 @@ def _train(task: Task, train_data: tuple[Tensor, ...], val_data: tuple[Tensor, .
             log(f"epoch {epoch}/{config.epochs}: training diverged ({bad}); stopping with the best weights so far "
                 f"(epoch {state.best_epoch}); {path} keeps the last good checkpoint")
             break
-        train_means = _weighted_means(sums, n_train)
+        train_means = _weighted_means(sums, rows)
         state.epoch = epoch
         improved = val["total"] < state.best_val
         if improved:
             state.best, state.best_epoch, state.best_val, state.since_best = _copy(models), epoch, val["total"], 0
         else:
             state.since_best += 1
-        state.history.append({"epoch": epoch, "train": train_means, "val": val, "seconds": time.perf_counter() - t0})
+        state.history.append({"epoch": epoch, "train": train_means, "val": val, "seconds": time.perf_counter() - t0,
+                              "lr": config.learning_rate * config.lr_decay ** (epoch - 1)})
         if state.since_best >= config.patience:
             plateau = val["total"] <= state.best_val + config.tolerance * abs(state.best_val)
             state.stopped = "converged" if plateau else "early_stopping"
