@@ -3,7 +3,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
-APT_PACKAGES := mrcal python3-mrcal libegl1 libgl1-mesa-dri chromium chromium-driver
+APT_PACKAGES := mrcal python3-mrcal libegl1 libgl1-mesa-dri chromium chromium-driver libjs-three
 DATASET ?= datasets/demo.yaml
 
 .PHONY: setup system-packages demo test bench report clean
@@ -32,7 +32,10 @@ system-packages:
 demo: setup
 	$(BIN)/facestudio run --dataset $(DATASET)
 	$(BIN)/facestudio report --dataset $(DATASET) --out report
+	mkdir -p clips
+	$(BIN)/facestudio animate --dataset $(DATASET) --text Italien --explain --out clips/italien.mp4 --export clips/italien
 	@echo "QA report: report/index.html"
+	@echo "clip of \"Italien\": clips/italien.mp4 (exports: clips/italien/)"
 
 test: setup
 	$(BIN)/ruff check .
@@ -45,4 +48,4 @@ report: setup
 	$(BIN)/facestudio report --dataset $(DATASET) --out report
 
 clean:
-	rm -rf .facestudio report bench.json
+	rm -rf .facestudio report clips bench.json

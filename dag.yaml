@@ -5,8 +5,8 @@
 sources:
   label_table: datasets/visemes.yaml
 benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench, stages.landmarks.bench, stages.track.bench,
-             stages.texture.bench]
-commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli, stages.landmarks.cli]
+             stages.texture.bench, stages.animation.bench]
+commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli, stages.landmarks.cli, stages.synthesis.cli]
 stages:
   capture:
     run: stages.capture:run
@@ -158,3 +158,37 @@ stages:
       - {check: "diverged == 0", severity: error}
       - {check: "psnr_test_db >= 28", severity: warn}
       - {check: "pca_rmse_test < 0.3", severity: warn}
+  animation:
+    run: stages.animation:run
+    description: >-
+      The auto-regressive animation network (Fig. 4): previous latent and time-stamp, current and next label, a style
+      vector per sequence; trained on the vae's latents and the annotations' segments, whole sequences held out; the
+      current-label-only ablation beside it; held-out sequences decoded with their true timing, in latents and at the mouth.
+    inputs: [vae, annotations, facemodel, track]
+    select:
+      annotations: [sequences.json]
+      facemodel: [model.npz]
+    params_model: stages.animation.params:AnimationParams
+    checks:
+      - {check: "sequences_test > 0", severity: error}
+      - {check: "rmse_test <= 0.35", severity: warn}
+      - {check: "rmse_test < rmse_test_current_only", severity: warn, optional: true}
+      - {check: "mouth_err_mm_test < mouth_err_mm_test_current_only", severity: warn, optional: true}
+  preview:
+    run: stages.preview:run
+    description: >-
+      A fixed script rendered after each training ("Italien", "Regen und Wind", an expression in two styles, a turntable)
+      by the synthesis `facestudio animate` runs: labels -> latents -> vae decode -> ROI pasted into the actor's texture
+      -> posed mesh -> OpenGL render, beside the recorded frames where the recording holds the word; the synthesis fps.
+    inputs: [animation, vae, facemodel, texture, calibrate, track, annotations, capture]
+    select:
+      annotations: [sequences.json]
+      facemodel: [model.npz]
+      calibrate: [cameras.json]
+      capture: [session.json, "frames/**"]
+    sources:
+      label_table: {include: ["**"]}
+    params_model: stages.preview.params:PreviewParams
+    checks:
+      - {check: "clips > 0", severity: error}
+      - {check: "fps >= 40", severity: warn}

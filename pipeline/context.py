@@ -85,6 +85,14 @@ class Report:
         shutil.copyfile(source, self.dir / name)
         self.blocks.append({"kind": "video", "file": name, "caption": caption})
 
+    def page(self, folder: str, caption: str = "", height: int = 560) -> Path:
+        """Add an interactive page the stage writes itself: `report/<folder>/index.html` and what it loads, all
+        relative and offline; the site copies the folder and shows the page in a frame. Returns the folder."""
+        target = self.dir / folder
+        target.mkdir(parents=True, exist_ok=True)
+        self.blocks.append({"kind": "page", "file": folder, "caption": caption, "height": height})
+        return target
+
     def save(self) -> None:
         if self.blocks:
             self.dir.mkdir(parents=True, exist_ok=True)

@@ -97,6 +97,9 @@ def _blocks(manifest: dict[str, Any] | None, art_dir: Path | None, site_dir: Pat
             media.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(art_dir / REPORT_DIR / b["file"], media / b["file"])
             out.append({**b, "src": f"{stage}/{b['file']}"})
+        elif b["kind"] == "page":
+            shutil.copytree(art_dir / REPORT_DIR / b["file"], media / b["file"], dirs_exist_ok=True)
+            out.append({**b, "src": f"{stage}/{b['file']}/index.html"})
         elif b["kind"] == "table":
             columns = list(dict.fromkeys(k for row in b["rows"] for k in row))
             out.append({**b, "columns": columns, "rows": [{c: _fmt(row.get(c, "")) for c in columns} for row in b["rows"]]})

@@ -1,0 +1,28 @@
+"""The animation's figures: latent RMSE, and the mouth's 3-D error in millimetres (what a person would judge)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from stages.facemodel.posing import deformed
+
+MOUTH_LANDMARKS = np.arange(48, 68)  # of the 68-point scheme: the outer and inner lip contours
+
+
+def rmse(predicted: list[np.ndarray], truth: list[np.ndarray]) -> float:
+    """RMSE over every element of every sequence (frame 0 of each, the decoder's given start, left out)."""
+    err = np.concatenate([(p[1:] - t[1:]).ravel() for p, t in zip(predicted, truth)])
+    return float(np.sqrt(np.mean(err**2))) if len(err) else float("nan")
+
+
+def mouth_points(x0: np.ndarray, basis: np.ndarray, landmarks: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(T, 20, 3) metres in the model frame: the mouth landmarks of the face with PCA weights b (T, K)."""
+    return deformed(x0, basis, np.asarray(b, np.float64), landmarks[MOUTH_LANDMARKS])
+
+
+def mouth_error_mm(x0: np.ndarray, basis: np.ndarray, landmarks: np.ndarray, b: list[np.ndarray],
+                   b_true: list[np.ndarray]) -> float:
+    """Mean distance (mm) of the mouth landmarks between weights b and b_true, over frames 1.. of each sequence."""
+    pred = mouth_points(x0, basis, landmarks, np.concatenate([q[1:] for q in b]))
+    true = mouth_points(x0, basis, landmarks, np.concatenate([q[1:] for q in b_true]))
+    return float(1000 * np.linalg.norm(pred - true, axis=2).mean())
