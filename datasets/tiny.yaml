@@ -31,3 +31,7 @@ params:
     epochs: 20
     block_frames: 10
     heldout_every: 4
+  preview:  # one word, one style pair, a short viewer take: the test checks the plumbing, the demo the figures
+    texts: [Italien]
+    turntable_deg: 0
+    viewer_frames: 40

@@ -155,56 +155,63 @@ def test_synthetic_annotations_round_trip_to_ground_truth(tiny, tmp_path):
 
 
 ALL_CACHED = {s: "cached" for s in ("capture", "facemodel", "annotations", "calibrate", "landmark_predictor", "landmarks",
-                                     "track")}
+                                     "track", "texture", "roi", "vae", "animation", "preview")}
 
 
 def _status(spec: Path, store: Path) -> dict:
-    """The states of the stages up to track (the runs below stop there: texture would only add minutes)."""
     out = json.loads(facestudio("status", "--dataset", str(spec), "--store", str(store), "--json").stdout)
-    return {k: v["state"] for k, v in out["stages"].items() if k in ALL_CACHED}
+    return {k: v["state"] for k, v in out["stages"].items()}
 
 
 def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
-    """An exported recording run once; an annotation fix reruns annotations (and nothing when the fix
-    changes no label); a landmark fix reruns landmark_predictor, landmarks and track."""
+    """An exported recording run once, every stage; an annotation fix reruns annotations, animation and preview
+    (and nothing when the fix changes no label); a landmark fix reruns landmark_predictor, landmarks and track."""
     from stages.landmark_files import read_pts, write_pts
 
     rec = tmp_path / "recording"
     facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
     spec, store = rec / "dataset.yaml", tmp_path / "store"
-    def run(until: str) -> dict:
-        return json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), "--until", until, "--json").stdout)
 
-    first = run("track")
-    assert first["ok"] and run("annotations")["ok"]  # annotations is not on track's path
+    def run(until: str | None = None) -> dict:
+        return json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), *(["--until", until] if until else []),
+                                     "--json").stdout)
+
+    def ran(summary: dict) -> set[str]:
+        return {k for k, v in summary["stages"].items() if v["state"] == "ran"}
+
+    first = run()
+    assert first["ok"] and _status(spec, store) == ALL_CACHED
     eaf = rec / "annotations" / "speech01.eaf"
     text = eaf.read_text()
     first_label = text.split("<ANNOTATION_VALUE>")[1].split("<")[0]
     fixed = "a" if first_label != "a" else "E"
     eaf.write_text(text.replace(f"<ANNOTATION_VALUE>{first_label}<", f"<ANNOTATION_VALUE>{fixed}<", 1))
-    assert _status(spec, store) == {**ALL_CACHED, "annotations": "stale"}
+    stale = {"annotations": "stale", "animation": "stale", "preview": "stale"}
+    assert _status(spec, store) == {**ALL_CACHED, **stale}
     second = run("annotations")
-    assert {k for k, v in second["stages"].items() if v["state"] == "ran"} == {"annotations"}
-    assert {k for k, v in run("track")["stages"].items() if v["state"] == "ran"} == set()
+    assert ran(second) == {"annotations"}
     art = store / "annotations" / second["stages"]["annotations"]["key"]
     manifest = json.loads((art / "manifest.json").read_text())
     assert manifest["metrics"]["changes_since_previous"] == 1
     rows = json.loads((art / "report" / "report.json").read_text())["blocks"]
     change = next(b for b in rows if b.get("title", "").startswith("changes since"))["rows"][0]
     assert change["take"] == "speech01" and change["change"] == "relabelled"
+    assert ran(run()) == {"animation", "preview"}
+    assert _status(spec, store) == ALL_CACHED
     eaf.write_text(eaf.read_text().replace("<TIME_ORDER>", "<!-- checked by QA -->\n    <TIME_ORDER>", 1))
     third = run("annotations")
     assert third["stages"]["annotations"]["state"] == "ran"
     assert third["stages"]["annotations"]["digest"] == second["stages"]["annotations"]["digest"]
-    assert _status(spec, store) == ALL_CACHED
+    assert _status(spec, store) == ALL_CACHED  # the same sequences: animation's inputs did not change
     # the landmark correction loop on the same store: a technician moves a point in one annotated frame
     pts = sorted((rec / "landmarks").rglob("*.pts"))[0]
     points = read_pts(pts)
     points[30] += (1.5, -0.5)
     write_pts(pts, points)
-    assert _status(spec, store) == {**ALL_CACHED, "landmark_predictor": "stale", "landmarks": "stale", "track": "stale"}
+    downstream = ("landmark_predictor", "landmarks", "track", "texture", "roi", "vae", "animation", "preview")
+    assert _status(spec, store) == {**ALL_CACHED, **{s: "stale" for s in downstream}}
     fourth = run("track")
-    assert {k for k, v in fourth["stages"].items() if v["state"] == "ran"} == {"landmark_predictor", "landmarks", "track"}
+    assert ran(fourth) == {"landmark_predictor", "landmarks", "track"}
     assert fourth["stages"]["landmarks"]["chunks_reused"] == 0  # a new predictor: every chunk again
     lines = pts.read_text().splitlines()
     pts.write_text("\n".join(lines[:-2] + lines[-1:]) + "\n")  # 67 points

@@ -153,8 +153,8 @@ def test_animate_refuses_bad_input_with_one_message(tiny, tmp_path, args, messag
 def test_animate_names_the_run_to_do_when_stages_are_not_current(tmp_path):
     proc = facestudio("animate", "--dataset", "datasets/tiny.yaml", "--store", str(tmp_path / "empty"), "--labels", "A",
                       check=False)
-    assert proc.returncode == 2
-    assert "facestudio run --dataset" in " ".join(proc.stdout.split()) and "--until animation" in proc.stdout
+    said = " ".join((proc.stdout + proc.stderr).split())
+    assert proc.returncode == 2 and "facestudio run --dataset" in said and "--until animation" in said
 
 
 @pytest.mark.browser

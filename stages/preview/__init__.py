@@ -52,7 +52,7 @@ def run(ctx: StageContext) -> None:
     for style in styles:
         script.append({"name": f"{' '.join(p.expression)} style ({style[0]:+.2f}, {style[1]:+.2f})",
                        "labels": list(p.expression), "style": tuple(style), "turntable": 0.0})
-    if p.texts:
+    if p.texts and p.turntable_deg > 0:
         script.append({**script[0], "name": f"{p.texts[0]} turntable", "turntable": p.turntable_deg})
     clips_dir = ctx.out_dir / "clips"
     clips_dir.mkdir()
@@ -91,9 +91,10 @@ def run(ctx: StageContext) -> None:
                               [art.labels[k] if k >= 0 else "" for k in frame_labels[shown]])]
     for item, clip, _ in made:
         if not item["turntable"]:
-            viewer_clips.append(clip_data(item["name"], clip.fps, clip.frames.weights, clip.poses,
-                                          [paste(studio.base_texture, t, studio.face.roi) for t in clip.frames.roi_textures],
-                                          clip.frame_labels))
+            n = p.viewer_frames
+            viewer_clips.append(clip_data(item["name"], clip.fps, clip.frames.weights[:n], clip.poses[:n],
+                                          [paste(studio.base_texture, t, studio.face.roi) for t in clip.frames.roi_textures[:n]],
+                                          clip.frame_labels[:n]))
     centre, up, forward = studio.face_axes
     folder = ctx.report.page("viewer", f"The tracked, textured mesh of {take} and the preview clips: drag to orbit, "
                              "scroll to zoom, the slider picks a frame.", height=600)
