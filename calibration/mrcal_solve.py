@@ -25,11 +25,16 @@ def solve(problem: dict) -> dict:
     indices = np.array(problem["indices_frame_camintrinsics_camextrinsics"], np.int32)
     missing = observations[..., 2] < 0
     calobject_warp = np.zeros(2)
-    stats = mrcal.optimize(intrinsics, extrinsics, frames, None, observations, indices, None, None,
-                           str(problem["lensmodel"]), imagersizes=np.array(problem["imagersizes"], np.int32),
-                           calobject_warp=calobject_warp, do_optimize_calobject_warp=True,
-                           calibration_object_spacing=float(problem["spacing"]),
-                           do_apply_outlier_rejection=True, do_apply_regularization=True)
+    # Outlier rejection straight from the seed made the result depend on floating-point rounding (fx 524 to 534
+    # on OpenCV's sample, FMA or not): as mrcal-calibrate-cameras does, the frames and the intrinsics' core settle
+    # first, then everything is solved with rejection from there
+    for distortions, reject in ((False, False), (True, True)):
+        stats = mrcal.optimize(intrinsics, extrinsics, frames, None, observations, indices, None, None,
+                               str(problem["lensmodel"]), imagersizes=np.array(problem["imagersizes"], np.int32),
+                               calobject_warp=calobject_warp, do_optimize_calobject_warp=distortions,
+                               do_optimize_intrinsics_distortions=distortions,
+                               calibration_object_spacing=float(problem["spacing"]),
+                               do_apply_outlier_rejection=reject, do_apply_regularization=True)
     n_board = observations[..., 0].size * 2
     residuals = np.asarray(stats["x"])[:n_board].reshape(*observations.shape[:3], 2)
     inliers = observations[..., 2] > 0
