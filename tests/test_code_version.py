@@ -102,14 +102,15 @@ def test_editing_a_module_two_imports_deep_changes_the_stage(project_copy):
     root, stages = project_copy
     before = _versions(stages)
     # calibration.intrinsics is imported by calibration.solve and calibration.rig, which calibrate imports,
-    # and track imports calibration.rig (world_alignment); the posing module only track and texture import
+    # and track imports calibration.rig (world_alignment); the posing module track, texture, animation (its mouth
+    # figure) and preview (synthesis) import
     with open(root / "calibration" / "intrinsics.py", "a") as f:
         f.write("\n# edited\n")
     after = _versions(stages)
     assert {n for n in stages if before[n] != after[n]} == {"calibrate", "track"}
     with open(root / "stages" / "facemodel" / "posing.py", "a") as f:
         f.write("\n# edited\n")
-    assert {n for n in stages if after[n] != _versions(stages)[n]} == {"track", "texture"}
+    assert {n for n in stages if after[n] != _versions(stages)[n]} == {"track", "texture", "animation", "preview"}
 
 
 def test_editing_a_module_no_stage_imports_changes_nothing(project_copy):
@@ -126,7 +127,8 @@ def test_a_data_file_of_an_imported_package_enters_the_digest(project_copy):
     before = _versions(stages)
     (root / "stages" / "annotations" / "notes.txt").write_text("a data file the stage's package ships\n")
     after = _versions(stages)
-    assert {n for n in stages if before[n] != after[n]} == {"annotations"}
+    # animation and preview read sequences.json through stages.annotations.artifact: the package is theirs too
+    assert {n for n in stages if before[n] != after[n]} == {"annotations", "animation", "preview"}
 
 
 def test_code_version_reruns_the_importing_stage_end_to_end(toy):

@@ -86,8 +86,8 @@ def animate(args: argparse.Namespace) -> int:
             raise UserError("--labels holds no labels")
     dataset = load_dataset(Path(args.dataset))
     with Engine(dataset, ArtifactStore(Path(args.store))) as engine:
-        folders = {s: engine.store.artifact_dir(s, engine.require_current_key(s)) for s in Studio.NEEDS}
         keys = {s: engine.require_current_key(s) for s in Studio.NEEDS}
+        folders = {s: engine.store.artifact_dir(s, key) for s, key in keys.items()}
     studio = Studio(folders)
     art = studio.animation
     spoken = []
