@@ -11,6 +11,7 @@ from .catalog import Catalog
 from .errors import UserError
 from .hashing import file_sha256
 from .lock import StoreLock
+from .states import PRODUCED, RunStatus
 from .store import CHUNK_META, MANIFEST, ArtifactStore
 
 
@@ -60,8 +61,25 @@ def verify(store: ArtifactStore) -> tuple[int, list[Problem]]:
     return checked, problems
 
 
+def latest_successful_state(catalog: Catalog) -> set[tuple[str, str]]:
+    """(stage, key) of each dataset's stages in the most recent successful run that reached them (a run
+    --until a stage leaves the later stages as the runs before made them)."""
+    seen: set[tuple[str, str]] = set()
+    keep: set[tuple[str, str]] = set()
+    for run in catalog.runs():
+        if run["status"] != RunStatus.OK:
+            continue
+        for r in catalog.run_stages(run["id"]):
+            if r["key"] and r["state"] in PRODUCED and (run["dataset"], r["stage"]) not in seen:
+                seen.add((run["dataset"], r["stage"]))
+                keep.add((r["stage"], r["key"]))
+    return keep
+
+
 def gc(store: ArtifactStore, keep_last: int) -> list[Path]:
-    """Remove artifacts and chunks that none of the last `keep_last` runs used; returns what went."""
+    """Remove artifacts and chunks that none of the last `keep_last` runs used and that are not the latest
+    successful state (each dataset's stages as its most recent successful runs left them: a failed run
+    never counts against what the runs before it made current); returns what went."""
     if keep_last < 1:
         raise UserError("--keep-last must be at least 1: the latest run's artifacts are always kept")
     removed: list[Path] = []
@@ -71,6 +89,7 @@ def gc(store: ArtifactStore, keep_last: int) -> list[Path]:
             keep: set[tuple[str, str]] = set()
             for run in catalog.runs(limit=keep_last):
                 keep |= {(r["stage"], r["key"]) for r in catalog.run_stages(run["id"]) if r["key"]}
+            keep |= latest_successful_state(catalog)
             kept_chunks: set[Path] = set()
             for stage, key, path in list(store.iter_artifacts()):
                 if (stage, key) in keep:

@@ -158,6 +158,19 @@ def test_gc_keeps_what_the_latest_run_uses(toy):
     assert toy.fs("gc", "--store", str(toy.store), "--keep-last", "0", check=False).returncode == 2
 
 
+def test_gc_after_a_failed_run_keeps_the_latest_successful_state(toy):
+    first = toy.run()
+    number = toy.root / "data" / "takes" / "a" / "3.txt"
+    number.write_text("three\n")  # the ingest stage fails on it: the latest run made nothing current
+    assert toy.run(check=False)["ok"] is False
+    toy.fs("gc", "--store", str(toy.store), "--keep-last", "1")
+    for stage, state in first["stages"].items():
+        assert _artifacts(toy.store, stage) == [state["key"]], stage
+    number.write_text("3\n")  # fixed: everything the successful run made is still there
+    assert set(toy.status().values()) == {"cached"}
+    assert toy.fs("verify", "--store", str(toy.store)).returncode == 0
+
+
 @pytest.mark.parametrize("mutate, expected", [
     (lambda d: d["stages"]["final"].update(inputs=["sumary"]), "unknown input 'sumary'"),
     (lambda d: d["stages"]["ingest"].update(inputs=["final"]), "cycle in the stage graph"),
