@@ -9,6 +9,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Protocol
 
+from .errors import UserError
 from .hashing import file_sha256, tree_digest
 
 
@@ -41,20 +42,36 @@ def glob_regex(pattern: str) -> re.Pattern[str]:
 
 
 def _walk(root: Path) -> list[tuple[str, os.stat_result]]:
-    """Every regular file under root (hidden names skipped) as (relative POSIX path, stat)."""
+    """Every regular file under root (hidden names skipped) as (relative POSIX path, stat).
+
+    Symbolic links are followed only inside the source folder: a link whose target lies outside it, a link
+    that closes a loop and a dangling link are each a UserError naming the link, so nothing from outside a
+    recording ever enters a key or an artifact, and a loop cannot run the walk forever."""
     if root.is_file():
         return [(root.name, root.stat())]
+    real_root = root.resolve()
     found: list[tuple[str, os.stat_result]] = []
-    stack = [("", root)]
+    # each folder to visit with the real folders above it: entering one of those again is a loop
+    stack: list[tuple[str, Path, frozenset[Path]]] = [("", root, frozenset({real_root}))]
     while stack:
-        prefix, folder = stack.pop()
+        prefix, folder, above = stack.pop()
         with os.scandir(folder) as entries:
             for entry in entries:
                 if entry.name.startswith("."):
                     continue
                 rel = prefix + entry.name
+                if entry.is_symlink():
+                    target = Path(entry.path).resolve()
+                    if not target.is_relative_to(real_root):
+                        raise UserError(f"{entry.path}: a symbolic link out of the source folder {root} (to {target}); "
+                                        "copy the files in, or point the dataset spec at the folder that holds them")
+                    if not target.exists():
+                        raise UserError(f"{entry.path}: a dangling symbolic link (to {target})")
                 if entry.is_dir():
-                    stack.append((rel + "/", Path(entry.path)))
+                    real = Path(entry.path).resolve()
+                    if real in above:
+                        raise UserError(f"{entry.path}: a symbolic link loop (it leads back to {real})")
+                    stack.append((rel + "/", Path(entry.path), above | {real}))
                 elif entry.is_file():
                     found.append((rel, entry.stat()))
     return sorted(found)

@@ -158,6 +158,28 @@ def test_gc_keeps_what_the_latest_run_uses(toy):
     assert toy.fs("gc", "--store", str(toy.store), "--keep-last", "0", check=False).returncode == 2
 
 
+def test_symbolic_links_stay_inside_the_source_folder(toy, tmp_path):
+    takes = toy.root / "data" / "takes"
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "1.txt").write_text("7\n")
+    (takes / "c").symlink_to(takes / "a", target_is_directory=True)  # inside the folder: followed
+    summary = toy.run()
+    assert summary["ok"] and summary["stages"]["ingest"]["state"] == "ran"
+    assert (toy.store / "ingest" / summary["stages"]["ingest"]["key"] / "items" / "takes" / "c" / "3.txt").read_text() == "3\n"
+    for link, target, message in ((takes / "evil", outside, "a symbolic link out of the source folder"),
+                                  (takes / "a" / "loop", takes, "a symbolic link loop"),
+                                  (takes / "gone", tmp_path / "nothing", "a symbolic link out of the source folder")):
+        link.symlink_to(target, target_is_directory=True)
+        for command in ("run", "status"):
+            proc = toy.fs(command, "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+            said = " ".join((proc.stdout + proc.stderr).split())
+            assert proc.returncode == 2 and message in said and f"takes/{link.relative_to(takes)}" in said, (command, said)
+            assert "Traceback" not in proc.stderr
+        link.unlink()
+    assert not list((toy.store / "ingest").glob("*/items/takes/evil"))
+
+
 def test_gc_after_a_failed_run_keeps_the_latest_successful_state(toy):
     first = toy.run()
     number = toy.root / "data" / "takes" / "a" / "3.txt"
