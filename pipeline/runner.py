@@ -23,6 +23,7 @@ from .context import ChunkResult, InputArtifact, Item, Progress, StageContext
 from .dag import Stage
 from .errors import UserError
 from .executors import ChunkTask, Executor, InlineExecutor, load_function, read_chunk_meta
+from .hashing import file_sha256
 from .keys import chunk_key, code_version, stage_key
 from .lock import StoreLock
 from .sources import SourceSet, glob_regex, select_sources
@@ -255,9 +256,34 @@ class Engine:
         return {i: InputArtifact(i, states[i].key, states[i].digest, self.store.artifact_dir(i, states[i].key))
                 for i in stage.spec.inputs}
 
+    def check_inputs(self, stage: Stage, states: dict[str, StageState]) -> None:
+        """Refuse to run on an input artifact whose files no longer match the digests its manifest recorded: size
+        and mtime first (the stat cache), a re-hash where they changed."""
+        for i in stage.spec.inputs:
+            folder = self.store.artifact_dir(i, states[i].key)
+            manifest = self.store.manifest(i, states[i].key) or {}
+            for rel, digest in manifest.get("files", {}).items():
+                path = folder / rel
+                try:
+                    st = path.stat()
+                except FileNotFoundError:
+                    changed = "is missing"
+                else:
+                    seen = self.catalog.lookup(str(path), st.st_size, st.st_mtime_ns)
+                    if seen is None:
+                        seen = file_sha256(path)
+                        self.catalog.remember(str(path), st.st_size, st.st_mtime_ns, seen)
+                    changed = "was changed after it was made" if seen != digest else ""
+                if changed:
+                    raise UserError(f"stage {stage.name!r}: its input {i} ({folder}) is not as recorded: {rel} {changed}. "
+                                    f"`facestudio verify --store {self.store.root}` lists every such file; "
+                                    f"`facestudio run --force {i}` makes the artifact again")
+        self.catalog.flush_stats()
+
     def _execute(self, stage: Stage, key: str, states: dict[str, StageState], input_digests: dict[str, str],
                  forced: bool, executor: Executor, run_id: int) -> tuple[StageState, dict[str, Any] | None]:
         name = stage.name
+        self.check_inputs(stage, states)
         tmp = self.store.new_tmp(name)
         logger = logging.getLogger(f"facestudio.stage.{name}")
         logger.setLevel(logging.INFO)

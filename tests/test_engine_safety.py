@@ -180,6 +180,21 @@ def test_symbolic_links_stay_inside_the_source_folder(toy, tmp_path):
     assert not list((toy.store / "ingest").glob("*/items/takes/evil"))
 
 
+def test_a_stage_refuses_an_input_changed_on_disk(toy):
+    first = toy.run()
+    folder = toy.store / "summary" / first["stages"]["summary"]["key"]
+    rel = next(r for r in json.loads((folder / "manifest.json").read_text())["files"] if not r.startswith("report"))
+    toy.run("--force", "final")  # untouched inputs: runs
+    original = (folder / rel).read_text()
+    (folder / rel).write_text("999\n")
+    proc = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), "--force", "final", check=False)
+    said = " ".join((proc.stdout + proc.stderr).split())
+    assert proc.returncode == 2 and "input summary" in said and f"{rel} was changed after it was made" in said
+    assert "facestudio verify" in said and "Traceback" not in proc.stderr
+    (folder / rel).write_text(original)  # the same content again (a new mtime): re-hashed, and accepted
+    assert toy.run("--force", "final")["ok"]
+
+
 def test_gc_after_a_failed_run_keeps_the_latest_successful_state(toy):
     first = toy.run()
     number = toy.root / "data" / "takes" / "a" / "3.txt"
