@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable
@@ -12,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from .errors import UserError
@@ -75,7 +77,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     else:
         for s in states:
             if s.state not in DONE:
-                console.print(f"[{STATE_STYLE[s.state]}]{s.stage}: {s.state}[/] {s.message}")
+                console.print(f"[{STATE_STYLE[s.state]}]{s.stage}: {s.state}[/] {escape(s.message)}")
         console.print(f"run {run_id}: " + ("[green]ok[/]" if summary["ok"] else "[red]not complete[/]"))
     return 0 if summary["ok"] else 1
 
@@ -92,7 +94,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         table.add_column(col)
     for s in plan:
         table.add_row(s.stage, f"[{STATE_STYLE[s.state]}]{s.state}[/]", s.key or "-",
-                      f"{s.seconds:.2f}" if s.state == RunState.CACHED else "", s.message)
+                      f"{s.seconds:.2f}" if s.state == RunState.CACHED else "", escape(s.message))
     out.print(table)
     return 0
 
@@ -119,10 +121,10 @@ def cmd_show(args: argparse.Namespace) -> int:
         table.add_column("name")
         table.add_column("value")
         for k, v in sorted(mapping.items()):
-            table.add_row(k, f"{v:.6g}" if isinstance(v, float) else json.dumps(v))
+            table.add_row(escape(k), f"{v:.6g}" if isinstance(v, float) else escape(json.dumps(v)))
         out.print(table)
     for c in manifest["checks"]:
-        out.print(("[green]pass[/] " if c["passed"] else f"[red]{c['severity']}[/] ") + c["message"])
+        out.print(("[green]pass[/] " if c["passed"] else f"[red]{c['severity']}[/] ") + escape(c["message"]))
     out.print(f"{len(manifest['files'])} files; inputs: " +
               (", ".join(f"{k} {v['key']}" for k, v in manifest["inputs"].items()) or "none"))
     return 0
@@ -165,7 +167,7 @@ def cmd_qa(args: argparse.Namespace) -> int:
     with _engine(args) as engine:
         key = engine.require_current_key(args.stage)
         engine.catalog.record_approval(args.stage, key, args.decision, args.note)
-    console.print(f"{args.decision}d {args.stage} {key}: {args.note}")
+    console.print(f"{args.decision}d {args.stage} {key}: {escape(args.note)}")
     return 0
 
 
@@ -175,7 +177,7 @@ def cmd_verify(args: argparse.Namespace) -> int:
 
     checked, problems = verify(_store(args))
     for p in problems:
-        console.print(f"[red]{p}[/]")
+        console.print(f"[red]{escape(str(p))}[/]")
     console.print(f"verified {checked} files: " + (f"[red]{len(problems)} problems[/]" if problems else "[green]all intact[/]"))
     return 1 if problems else 0
 
@@ -186,7 +188,7 @@ def cmd_gc(args: argparse.Namespace) -> int:
 
     removed = gc(_store(args), args.keep_last)
     for path in removed:
-        console.print(f"removed {path}")
+        console.print(f"removed {escape(str(path))}")
     console.print(f"gc: removed {len(removed)} entries, kept what the last {args.keep_last} runs used")
     return 0
 
@@ -276,6 +278,10 @@ def _extension_modules() -> list[str]:
         return []
 
 
+def _terminated(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     import importlib
 
@@ -284,10 +290,11 @@ def main(argv: list[str] | None = None) -> int:
     for module in _extension_modules():
         COMMANDS.update(importlib.import_module(module).add_commands(sub))
     args = parser.parse_args(argv)
+    signal.signal(signal.SIGTERM, _terminated)  # a kill ends a run as Ctrl-C does: lock released, run recorded
     try:
         return COMMANDS[args.command](args)
     except UserError as exc:
-        console.print(f"[red bold]error:[/] {exc}")
+        console.print(f"[red bold]error:[/] {escape(str(exc))}")
         return exc.exit_code
     except KeyboardInterrupt:
         console.print("[red]interrupted[/]")

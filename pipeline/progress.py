@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
 
 from .runner import Observer, StageState
@@ -70,4 +71,4 @@ class RichObserver(Observer):
         warn = [c for c in state.checks if not c["passed"] and c["severity"] == "warn"]
         self.console.print(f"{state.stage:<14} {MARK.get(state.state, state.state)} {state.key or ''}"
                            + (f" {state.seconds:.2f} s" if state.state == RunState.RAN else "") + extra
-                           + "".join(f"\n  [yellow]warn[/] {c['message']}" for c in warn))
+                           + "".join(f"\n  [yellow]warn[/] {escape(c['message'])}" for c in warn))

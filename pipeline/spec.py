@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -49,11 +50,22 @@ def _type_ok(default: Any, value: Any) -> bool:
     return isinstance(value, type(default))
 
 
+def _non_finite(value: Any, loc: tuple) -> tuple | None:
+    """Where a NaN or infinite number hides in a param value (YAML's .nan, .inf), or None."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return loc
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    return next((hit for k, v in items if (hit := _non_finite(v, (*loc, k))) is not None), None)
+
+
 def _resolve_params(doc: YamlDocument, spec: DatasetSpec, dag: Dag) -> dict[str, dict[str, Any]]:
     params = {name: dict(stage.spec.params) for name, stage in dag.stages.items()}
     for stage_name in spec.params:
         if stage_name not in dag.stages:
             raise doc.error(("params", stage_name), f"params for unknown stage {stage_name!r} (stages: {', '.join(dag.stages)})")
+    bad = _non_finite(spec.params, ("params",))
+    if bad is not None:
+        raise doc.error(bad, f"param {'.'.join(map(str, bad[1:]))} must be a finite number (NaN and infinity are refused)")
     for stage_name, stage in dag.stages.items():
         overrides = spec.params.get(stage_name) or {}
         if stage.params_model is not None:

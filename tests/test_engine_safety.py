@@ -6,6 +6,7 @@ import copy
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -58,6 +59,33 @@ def test_sigkill_mid_chunk_leaves_no_partial_artifact_and_resumes(toy, tmp_path)
 
     assert digests(json.loads(uninterrupted.stdout)) == digests(resumed)
     assert toy.fs("verify", "--store", str(toy.store)).returncode == 0
+
+
+def test_sigterm_ends_a_run_as_ctrl_c_does(toy):
+    proc, _ = _start_slow_run(toy, "takes/a/1")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "interrupted" in err
+    assert not (toy.store / "lock").exists()  # released: the next run needs no unlock
+    with sqlite3.connect(toy.store / "catalog.sqlite") as db:
+        assert db.execute("SELECT status FROM runs ORDER BY id DESC LIMIT 1").fetchone()[0] != "running"
+    assert toy.run()["ok"]
+
+
+def test_user_text_is_printed_literally(toy):
+    toy.run()
+    note = "checked [/] and [noise] by hand"
+    proc = toy.fs("qa", "approve", "summary", "--dataset", str(toy.spec), "--store", str(toy.store), "--note", note)
+    assert note in " ".join(proc.stderr.split())
+    assert "Traceback" not in proc.stderr
+
+
+def test_non_finite_params_are_refused_with_their_line(toy):
+    toy.spec.write_text("name: toy\ndag: dag.yaml\nsources: {data: data}\nparams:\n  ingest:\n    scale: .nan\n")
+    proc = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+    said = " ".join(proc.stderr.split())
+    assert proc.returncode == 2 and "ingest.scale must be a finite number" in said and "toy.yaml:6:" in said, said
+    assert "Traceback" not in proc.stderr
 
 
 def test_second_run_on_a_locked_store_fails_at_once(toy):
