@@ -9,8 +9,8 @@ from pathlib import Path
 
 from .catalog import Catalog
 from .errors import UserError
-from .hashing import file_sha256
 from .lock import StoreLock
+from .sources import DigestCache, cached_sha256
 from .states import PRODUCED, RunStatus
 from .store import CHUNK_META, MANIFEST, ArtifactStore
 
@@ -24,14 +24,23 @@ class Problem:
         return f"{self.path}: {self.problem}"
 
 
-def _check_files(root: Path, files: dict[str, str], skip: set[str]) -> list[Problem]:
-    problems = []
+def mismatched_files(root: Path, files: dict[str, str], cache: DigestCache | None = None) -> list[tuple[str, str | None]]:
+    """(relative path, its sha256 now, or None where it is missing) of each listed file that no longer has its
+    recorded digest; with a cache, a file whose size and mtime it knows is not hashed again."""
+    out = []
     for rel, digest in files.items():
         path = root / rel
         if not path.is_file():
-            problems.append(Problem(path, "missing"))
-        elif file_sha256(path) != digest:
-            problems.append(Problem(path, f"corrupted: sha256 {file_sha256(path)[:12]}…, manifest says {digest[:12]}…"))
+            out.append((rel, None))
+        elif (now := cached_sha256(path, path.stat(), cache)) != digest:
+            out.append((rel, now))
+    return out
+
+
+def _check_files(root: Path, files: dict[str, str], skip: set[str]) -> list[Problem]:
+    problems = [Problem(root / rel, "missing" if now is None else
+                        f"corrupted: sha256 {now[:12]}…, manifest says {files[rel][:12]}…")
+                for rel, now in mismatched_files(root, files)]
     listed = set(files) | skip
     for path in sorted(p for p in root.rglob("*") if p.is_file()):
         if path.relative_to(root).as_posix() not in listed:

@@ -23,9 +23,9 @@ from .context import ChunkResult, InputArtifact, Item, Progress, StageContext
 from .dag import Stage
 from .errors import UserError
 from .executors import ChunkTask, Executor, InlineExecutor, load_function, read_chunk_meta
-from .hashing import file_sha256
 from .keys import chunk_key, code_version, stage_key
 from .lock import StoreLock
+from .maintenance import mismatched_files
 from .sources import SourceSet, glob_regex, select_sources
 from .spec import Dataset
 from .states import DONE, RunState, RunStatus
@@ -261,23 +261,14 @@ class Engine:
         and mtime first (the stat cache), a re-hash where they changed."""
         for i in stage.spec.inputs:
             folder = self.store.artifact_dir(i, states[i].key)
-            manifest = self.store.manifest(i, states[i].key) or {}
-            for rel, digest in manifest.get("files", {}).items():
-                path = folder / rel
-                try:
-                    st = path.stat()
-                except FileNotFoundError:
-                    changed = "is missing"
-                else:
-                    seen = self.catalog.lookup(str(path), st.st_size, st.st_mtime_ns)
-                    if seen is None:
-                        seen = file_sha256(path)
-                        self.catalog.remember(str(path), st.st_size, st.st_mtime_ns, seen)
-                    changed = "was changed after it was made" if seen != digest else ""
-                if changed:
-                    raise UserError(f"stage {stage.name!r}: its input {i} ({folder}) is not as recorded: {rel} {changed}. "
-                                    f"`facestudio verify --store {self.store.root}` lists every such file; "
-                                    f"`facestudio run --force {i}` makes the artifact again")
+            files = (self.store.manifest(i, states[i].key) or {}).get("files", {})
+            bad = mismatched_files(folder, files, self.catalog)
+            if bad:
+                rel, now = bad[0]
+                changed = "is missing" if now is None else "was changed after it was made"
+                raise UserError(f"stage {stage.name!r}: its input {i} ({folder}) is not as recorded: {rel} {changed}. "
+                                f"`facestudio verify --store {self.store.root}` lists every such file; "
+                                f"`facestudio run --force {i}` makes the artifact again")
         self.catalog.flush_stats()
 
     def _execute(self, stage: Stage, key: str, states: dict[str, StageState], input_digests: dict[str, str],

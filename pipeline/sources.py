@@ -18,6 +18,16 @@ class DigestCache(Protocol):
     def remember(self, path: str, size: int, mtime_ns: int, digest: str) -> None: ...
 
 
+def cached_sha256(path: Path, st: os.stat_result, cache: DigestCache | None) -> str:
+    """The file's sha256: from the cache where it knows the file's size and mtime, else hashed (and remembered)."""
+    digest = cache.lookup(str(path), st.st_size, st.st_mtime_ns) if cache else None
+    if digest is None:
+        digest = file_sha256(path)
+        if cache:
+            cache.remember(str(path), st.st_size, st.st_mtime_ns, digest)
+    return digest
+
+
 @lru_cache(maxsize=256)
 def glob_regex(pattern: str) -> re.Pattern[str]:
     """A glob over relative POSIX paths: `*` and `?` stay within a folder, `**` crosses folders."""
@@ -105,11 +115,5 @@ def select_sources(name: str, root: Path | None, include: list[str], exclude: li
     for rel, st in _walk(root):
         if not any(r.match(rel) for r in inc) or any(r.match(rel) for r in exc):
             continue
-        full = str(root if root.is_file() else root / rel)
-        digest = cache.lookup(full, st.st_size, st.st_mtime_ns) if cache else None
-        if digest is None:
-            digest = file_sha256(Path(full))
-            if cache:
-                cache.remember(full, st.st_size, st.st_mtime_ns, digest)
-        files[rel] = digest
+        files[rel] = cached_sha256(root if root.is_file() else root / rel, st, cache)
     return SourceSet(name, root, files)
