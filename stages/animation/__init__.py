@@ -31,7 +31,7 @@ def run(ctx: StageContext) -> None:
     from .artifact import write_index
     from .data import LatentNormalisation, assemble, split_sequences, steps
     from .decode import decode_labels, decode_script
-    from .model import AnimationConfig, AnimationTask
+    from .model import AnimationConfig, AnimationTask, losses
     from .params import AnimationParams
     from .report import write_report
     from .scores import mouth_error_mm, rmse
@@ -103,15 +103,14 @@ def run(ctx: StageContext) -> None:
 
     def onestep_rmse(model, data: tuple[torch.Tensor, ...]) -> float:
         with torch.no_grad():
-            z, ts, lab, nxt, sid, target, _ = data
-            _, b = model(z, ts, lab, nxt, model.style_vectors(sid))
-        return float(((b[:, :-1] - target) ** 2).mean().sqrt())
+            return float(losses(model.config, model.eval(), data)["z_rmse_b"])
 
     def weights_of(z_list: list[np.ndarray]) -> list[np.ndarray]:
         return [vae.decode(norm.invert(z))[1] for z in z_list]
 
     truth_test = [zn[i] for i in test_idx]
-    tracked = [track.take(corpus.takes[i]).b[corpus.scripts[i].frames] for i in test_idx]
+    weights_tracked = {t: track.take(t).b for t in {corpus.takes[i] for i in test_idx}}
+    tracked = [weights_tracked[corpus.takes[i]][corpus.scripts[i].frames] for i in test_idx]
     predicted = {c: decoded(results[c].models["animation"], test_idx, False) for c in runs}
     metrics = {
         "sequences": len(corpus.ids), "sequences_test": int(test.sum()), "steps_train": len(train_data[0]),

@@ -172,7 +172,6 @@ class Corpus:
     takes: list[str]
     scripts: list[Script]
     latents: list[np.ndarray]  # (T_i, L) per script
-    rows: list[np.ndarray]  # (T_i,) rows of the latent table per script
     skipped: list[str]  # sequences left out: frames without a latent
 
 
@@ -195,7 +194,7 @@ def assemble(sequences: list, annotated: dict[str, np.ndarray], take_frames: dic
         row = np.full(frames, -1)
         row[latent_frame[mine]] = np.flatnonzero(mine)
         lookup[take] = row
-    ids, kinds, takes, scripts, latents, rows, skipped = [], [], [], [], [], [], []
+    ids, kinds, takes, scripts, latents, skipped = [], [], [], [], [], []
     for q in sequences:
         script = Script.from_segments(padded_segments(list(q.segments), annotated[q.take], context, rest_label),
                                       rest_label)
@@ -208,5 +207,4 @@ def assemble(sequences: list, annotated: dict[str, np.ndarray], take_frames: dic
         takes.append(q.take)
         scripts.append(script)
         latents.append(mu[r])
-        rows.append(r)
-    return Corpus(ids, kinds, takes, scripts, latents, rows, skipped)
+    return Corpus(ids, kinds, takes, scripts, latents, skipped)

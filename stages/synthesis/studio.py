@@ -86,7 +86,8 @@ class Studio:
     @cached_property
     def neutral_pose(self) -> np.ndarray:
         """The recording's median tracked head pose (pose6)."""
-        poses = np.concatenate([self.track.take(t).pose[self.track.take(t).tracked] for t in self.track.takes])
+        takes = [self.track.take(t) for t in self.track.takes]
+        poses = np.concatenate([tt.pose[tt.tracked] for tt in takes])
         return np.median(poses, axis=0)
 
     @cached_property
