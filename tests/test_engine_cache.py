@@ -117,14 +117,18 @@ def test_show_and_lineage(toy):
     assert shown["checks"][0]["passed"] is True
     assert "log.txt" in shown["files"] and "report/report.json" in shown["files"]
     tree = json.loads(toy.fs("lineage", "final", "--dataset", str(toy.spec), "--store", str(toy.store), "--json").stdout)
-    chain = []
-    node = tree
-    while node:
-        chain.append(node["stage"])
-        node = node["inputs"][0] if node["inputs"] else None
-    assert chain == ["final", "summary", "square", "ingest"]
-    assert node is None
-    assert tree["inputs"][0]["inputs"][0]["inputs"][0]["sources"]["data"]["files"] == 10
+    keys = {name: state["key"] for name, state in toy.run()["stages"].items()}
+    chain = [tree]  # final <- summary <- square <- ingest: each node has exactly one input, down to the root
+    for _ in range(len(keys)):  # bounded: a lineage that loops cannot hang the test
+        if not chain[-1]["inputs"]:
+            break
+        assert len(chain[-1]["inputs"]) == 1, chain[-1]
+        chain.append(chain[-1]["inputs"][0])
+    assert [(n["stage"], n["key"]) for n in chain] == [(s, keys[s]) for s in ("final", "summary", "square", "ingest")]
+    root = chain[-1]
+    assert root["inputs"] == []  # the chain ends at ingest, which reads only its source
+    assert root["sources"]["data"]["files"] == 10
+    assert all(n["sources"] == {} for n in chain[:-1])
     human = toy.fs("lineage", "final", "--dataset", str(toy.spec), "--store", str(toy.store)).stdout
     assert "ingest" in human and "10 files" in human
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import re
 import signal
 import sqlite3
 import subprocess
@@ -236,24 +237,48 @@ def test_gc_after_a_failed_run_keeps_the_latest_successful_state(toy):
     assert toy.fs("verify", "--store", str(toy.store)).returncode == 0
 
 
-@pytest.mark.parametrize("mutate, expected", [
-    (lambda d: d["stages"]["final"].update(inputs=["sumary"]), "unknown input 'sumary'"),
-    (lambda d: d["stages"]["ingest"].update(inputs=["final"]), "cycle in the stage graph"),
-    (lambda d: d["stages"]["side"].update(run="toystages.side:nope"), "has no function 'nope'"),
-    (lambda d: d["stages"]["side"].update(run="toystages.missing:run"), "module 'toystages.missing' not found"),
-    (lambda d: d["stages"]["side"].update(run="no colon"), "must be 'package.module:function'"),
-    (lambda d: d["stages"]["side"].update(colour="red"), "Extra inputs are not permitted"),
-    (lambda d: d["stages"]["summary"].update(checks=["rounded >> 3"]), "not of the form"),
-    (lambda d: d["stages"]["square"]["fan_out"].update(chunk_size=0), "greater than or equal to 1"),
+def _line_in_stage(text: str, stage: str, needle: str) -> int:
+    """The 1-based line of the first line holding `needle` inside stage's block of a dumped dag.yaml."""
+    lines = text.splitlines()
+    start = lines.index(f"  {stage}:")
+    return next(n for n, line in enumerate(lines[start + 1:], start + 2) if needle in line)
+
+
+CYCLE = ["ingest", "final", "summary", "square"]  # ingest reads final, which reads summary, which reads square, ...
+
+
+@pytest.mark.parametrize("mutate, expected, where", [
+    (lambda d: d["stages"]["final"].update(inputs=["sumary"]), "unknown input 'sumary'", ("final", "- sumary")),
+    (lambda d: d["stages"]["ingest"].update(inputs=["final"]), "cycle in the stage graph", None),
+    (lambda d: d["stages"]["side"].update(run="toystages.side:nope"), "has no function 'nope'", ("side", "run:")),
+    (lambda d: d["stages"]["side"].update(run="toystages.missing:run"), "module 'toystages.missing' not found",
+     ("side", "run:")),
+    (lambda d: d["stages"]["side"].update(run="no colon"), "must be 'package.module:function'", ("side", "run:")),
+    (lambda d: d["stages"]["side"].update(colour="red"), "Extra inputs are not permitted", ("side", "colour: red")),
+    (lambda d: d["stages"]["summary"].update(checks=["rounded >> 3"]), "not of the form", ("summary", "- rounded >> 3")),
+    (lambda d: d["stages"]["square"]["fan_out"].update(chunk_size=0), "greater than or equal to 1",
+     ("square", "chunk_size: 0")),
 ])
-def test_bad_dag_gives_one_clear_error_with_line(toy, mutate, expected):
+def test_bad_dag_gives_one_clear_error_with_line(toy, mutate, expected, where):
     dag = copy.deepcopy(TOY_DAG)
     mutate(dag)
     toy.write_dag(dag)
+    text = (toy.root / "dag.yaml").read_text()
     proc = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), check=False)
+    said = " ".join(proc.stderr.split())
     assert proc.returncode == 2, proc.stderr
-    assert expected in proc.stderr
-    assert "dag.yaml:" in proc.stderr and "Traceback" not in proc.stderr
+    assert expected in said and "Traceback" not in proc.stderr
+    if where is None:  # the cycle's path: its stages in input order, from one of them back to it
+        found = re.search(r"cycle in the stage graph: (\w+(?: -> \w+)+)", said)
+        assert found, said
+        path = found.group(1).split(" -> ")
+        assert path[0] == path[-1] and len(path) == len(CYCLE) + 1, path
+        turn = CYCLE.index(path[0])
+        assert path[:-1] == CYCLE[turn:] + CYCLE[:turn], path
+        where = (path[0], "inputs:")  # the line of the inputs that close the cycle
+    line = _line_in_stage(text, *where)
+    assert f"dag.yaml:{line}: " in said, (line, said)
+    assert len(re.findall(r"dag\.yaml:\d+:", said)) == 1, said  # one error, one line
     assert not toy.store.exists()
 
 

@@ -97,7 +97,22 @@ def test_required_approval_holds_dependents(toy):
     toy.fs("qa", "reject", "summary", "--dataset", str(toy.spec), "--store", str(toy.store), "--note", "no")
     assert toy.run(check=False)["stages"]["final"]["state"] == "awaiting_approval"
     toy.fs("qa", "approve", "summary", "--dataset", str(toy.spec), "--store", str(toy.store), "--note", "ok")
-    assert toy.run()["stages"]["final"]["state"] == "ran"
+    approved = toy.run()
+    assert approved["stages"]["final"]["state"] == "ran"
+    assert toy.run()["stages"]["final"]["state"] == "cached"  # the approval holds for that version, run after run
+    # a new version of summary (another divisor: another key, other output) needs a review of its own
+    toy.write_spec({"name": "toy", "dag": "dag.yaml", "sources": {"data": "data"}, "require_approval": ["summary"],
+                    "params": {"summary": {"divisor": 100}}})
+    changed = toy.run(check=False)
+    new_key = changed["stages"]["summary"]["key"]
+    assert changed["stages"]["summary"]["state"] == "ran" and new_key != approved["stages"]["summary"]["key"]
+    assert changed["stages"]["final"]["state"] == "awaiting_approval"
+    assert f"summary {new_key} needs a QA approval" in changed["stages"]["final"]["message"]
+    assert not changed["ok"]
+    toy.fs("qa", "approve", "summary", "--dataset", str(toy.spec), "--store", str(toy.store), "--note", "new divisor ok")
+    again = toy.run()
+    assert again["stages"]["final"]["state"] == "ran"
+    assert (toy.store / "final" / again["stages"]["final"]["key"] / "final.txt").read_text() == "final 5500\n"
 
 
 def _chromium_available() -> bool:
