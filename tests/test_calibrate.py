@@ -1,5 +1,6 @@
-"""Calibration: real photos against OpenCV's own result and mrcal, the synthetic rig against ground truth,
-exports that round-trip, and bad input."""
+"""Calibration: real photos against OpenCV's own result and mrcal, board images rendered from known cameras
+(always there, unlike ../shared) against their truth, the synthetic rig against ground truth, exports read by
+COLMAP's own reader, and bad input."""
 
 from __future__ import annotations
 
@@ -10,6 +11,120 @@ import cv2
 import numpy as np
 import pytest
 from conftest import facestudio, shared_dataset
+
+from calibration.boards import parse_board
+from calibration.camera import Camera
+from calibration.poses import R_from_axis_angle, T_from_R_t
+
+# ---- board images rendered from known cameras: the fixture of the tests that need images, not OpenCV's ----
+
+PX_PER_M, MARGIN = 4000, 0.02  # the board texture: 100 texels a 25 mm square, a 2 cm white margin
+RENDERED_BOARD = "chessboard:9x6:25mm"
+BACKGROUND = 96  # grey
+
+
+def pixel_rays(camera: Camera, supersample: int) -> np.ndarray:
+    """(H s, W s, 3) undistorted camera-frame directions (x, y, 1) of a supersampled pixel grid (pixel centres at
+    integers, docs/conventions.md): computed once per camera, what each sample sees then depends on the pose only."""
+    u = (np.arange(camera.width * supersample) + 0.5) / supersample - 0.5
+    v = (np.arange(camera.height * supersample) + 0.5) / supersample - 0.5
+    xy = camera.undistort_points(np.stack(np.meshgrid(u, v), -1).reshape(-1, 2)).reshape(len(v), len(u), 2)
+    return np.concatenate([xy, np.ones((*xy.shape[:2], 1))], -1)
+
+
+def render_board(texture: np.ndarray, rays: np.ndarray, T_cam_board: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """The printed board (BoardSpec.image, the project's own drawing) seen by a camera: each sample's ray met with
+    the board plane (a homography of normalised coordinates), the texture sampled there, the samples averaged."""
+    XY = rays @ np.linalg.inv(T_cam_board[:3][:, [0, 1, 3]]).T  # ray -> board (X, Y, 1) of the plane Z = 0
+    XY = XY[..., :2] / XY[..., 2:]
+    maps = ((XY + MARGIN) * PX_PER_M - 0.5).astype(np.float32)  # texel i's centre is at (i + 0.5) / PX_PER_M - MARGIN
+    img = cv2.remap(texture, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=float(BACKGROUND))
+    s = rays.shape[0] // size[1]
+    return np.round(img.reshape(size[1], s, size[0], s).mean((1, 3))).astype(np.uint8)
+
+
+def rendered_pair_cameras() -> tuple[Camera, Camera]:
+    """A stereo pair with known lenses (k1 k2 p1 p2): the left camera is the world, the right 10 cm to its right,
+    turned by 1.7 degrees."""
+    left = Camera("left", 640, 480, np.array([[600.0, 0, 322.0], [0, 601.0, 238.5], [0, 0, 1]]),
+                  np.array([-0.15, 0.05, 0.001, -0.0005]))
+    R = R_from_axis_angle(np.array([0.002, -0.03, 0.004]))
+    right = Camera("right", 640, 480, np.array([[610.0, 0, 318.0], [0, 609.0, 242.0], [0, 0, 1]]),
+                   np.array([-0.12, 0.03, -0.0008, 0.0006]), R, -R @ np.array([0.1, 0.002, -0.003]))
+    return left, right
+
+
+def rendered_board_poses(cameras: list[Camera], n: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """n poses T_world_board of RENDERED_BOARD, tilted up to 30 degrees, 35-50 cm away, every corner 15 px
+    inside every camera's image (the chessboard detector needs the whole board)."""
+    board = parse_board(RENDERED_BOARD)
+    obj, (w, h) = board.object_points(), board.size
+    poses = []
+    while len(poses) < n:
+        R = R_from_axis_angle(np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(-0.3, 0.3)]))
+        centre = np.array([rng.uniform(-0.06, 0.16), rng.uniform(-0.08, 0.08), rng.uniform(0.35, 0.5)])
+        T = T_from_R_t(R, centre - R @ np.array([w / 2, h / 2, 0]))
+        world = obj @ T[:3, :3].T + T[:3, 3]
+        if all((c.project(world) > 15).all() and (c.project(world) < np.array([c.width, c.height]) - 15).all()
+               for c in cameras):
+            poses.append(T)
+    return poses
+
+
+def write_rendered_captures(folder: Path, cameras: list[Camera], poses: list[np.ndarray], blank: tuple[str, ...] = (),
+                            supersample: int = 2) -> dict[str, dict[str, Path]]:
+    """folder/calib/<camera>/<NNN>.png, one image per board pose and camera (capture NNN: the pose's index), and per
+    name in `blank` an image of the empty background; returns camera -> capture -> path."""
+    texture = parse_board(RENDERED_BOARD).image(PX_PER_M, MARGIN).astype(np.float32)
+    out: dict[str, dict[str, Path]] = {}
+    for cam in cameras:
+        (folder / "calib" / cam.id).mkdir(parents=True, exist_ok=True)
+        rays, out[cam.id] = pixel_rays(cam, supersample), {}
+        for n, T_world_board in enumerate(poses):
+            out[cam.id][f"{n:03d}"] = folder / "calib" / cam.id / f"{n:03d}.png"
+            cv2.imwrite(str(out[cam.id][f"{n:03d}"]), render_board(texture, rays, cam.T_cam_world @ T_world_board,
+                                                                  (cam.width, cam.height)))
+        for name in blank:
+            out[cam.id][name] = folder / "calib" / cam.id / f"{name}.png"
+            cv2.imwrite(str(out[cam.id][name]), np.full((cam.height, cam.width), BACKGROUND, np.uint8))
+    return out
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> tuple[tuple[Camera, Camera], list[np.ndarray], dict[str, dict[str, Path]]]:
+    """The rendered pair's truth, its 12 board poses, and its images (capture 099: no board in either camera)."""
+    cameras = rendered_pair_cameras()
+    poses = rendered_board_poses(list(cameras), 12, np.random.default_rng(1))
+    return cameras, poses, write_rendered_captures(tmp_path_factory.mktemp("rendered"), list(cameras), poses, blank=("099",))
+
+
+@pytest.fixture(scope="module")
+def rendered_cli(rendered, tmp_path_factory) -> tuple[Path, dict]:
+    """`facestudio calibrate-images` on the rendered pair, as on OpenCV's (4 coefficients: the truth's model)."""
+    _, _, files = rendered
+    out = tmp_path_factory.mktemp("rendered-cli") / "out"
+    proc = facestudio("calibrate-images", "--board", RENDERED_BOARD, "--out", str(out), "--coefficients", "4", "--compare-mrcal",
+                      "--pair", *map(str, files["left"].values()), "--right", *map(str, files["right"].values()))
+    return out, json.loads(proc.stdout)
+
+
+def test_rendered_corners_are_where_the_cameras_project_them(rendered):
+    """The generated fixture itself: the detector finds every corner where the true camera projects it (no bias)."""
+    from calibration.boards import detect
+
+    cameras, poses, files = rendered
+    board = parse_board(RENDERED_BOARD)
+    errors = []
+    for cam in cameras:
+        for n, T in enumerate(poses):
+            det = detect(board, cv2.imread(str(files[cam.id][f"{n:03d}"]), cv2.IMREAD_GRAYSCALE))
+            assert len(det) == 54
+            errors.append(det.corners - cam.project(board.object_points()[det.ids] @ T[:3, :3].T + T[:3, 3]))
+        assert len(detect(board, cv2.imread(str(files[cam.id]["099"]), cv2.IMREAD_GRAYSCALE))) == 0
+    errors = np.concatenate(errors)
+    print("rendered corners: rms", np.sqrt((errors**2).sum(1).mean()), "mean", errors.mean(0), "worst", np.abs(errors).max())
+    assert np.sqrt((errors**2).sum(1).mean()) < 0.08 and np.abs(errors.mean(0)).max() < 0.01 and np.abs(errors).max() < 0.3
 
 
 @pytest.fixture(scope="module")
@@ -33,19 +148,68 @@ def test_opencv_backend_reproduces_opencv_on_the_left_camera(tmp_path):
     assert five["rms_px"] == pytest.approx(0.4087, abs=0.001)
 
 
+def opencv_reference() -> dict:
+    """OpenCV's own calibration of its stereo sample (5 coefficients, stereoCalibrate with the intrinsics fixed)."""
+    return json.loads((shared_dataset("opencv-stereo-chessboard") / "reference_calibration_computed.json").read_text())
+
+
+def rotation_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(cv2.Rodrigues(np.asarray(R, float))[0])))
+
+
 def test_eight_coefficients_stereo_and_mrcal(stereo):
     out, summary = stereo
-    left = summary["cameras"]["left"]
-    assert left["fx"] == pytest.approx(536.07, rel=0.002) and left["rms_px"] == pytest.approx(0.41, abs=0.015)
+    ref = opencv_reference()
+    # 8 coefficients against OpenCV's 5, left / right: measured fx 535.83 / 542.19 against 536.07 / 542.35 (0.05 % /
+    # 0.03 %), fy 0.07 % / 0.03 % off, cx, cy within 0.5 px; the RMS must not rise (the 8-coefficient model holds the
+    # 5): 0.3994 / 0.4575 against 0.4087 / 0.4586 px
+    for side in ("left", "right"):
+        cam, K = summary["cameras"][side], np.array(ref[side]["K"])
+        assert cam["fx"] == pytest.approx(K[0, 0], rel=1e-3) and cam["fy"] == pytest.approx(K[1, 1], rel=1e-3), side
+        assert cam["cx"] == pytest.approx(K[0, 2], abs=1.0) and cam["cy"] == pytest.approx(K[1, 2], abs=1.0), side
+        assert ref[side]["rms_px"] - 0.015 < cam["rms_px"] <= ref[side]["rms_px"], side
+    assert summary["cameras"]["right"]["fx"] == pytest.approx(542.35, abs=0.5)  # the README's figure
+    # the pair's relative pose (squares); OpenCV's: T = (-3.344, 0.042, 0.053), 0.312 degrees; measured here
+    # (-3.341, 0.041, 0.063) and 0.328 degrees, 0.042 degrees from OpenCV's rotation: the left principal point moved
+    # by 0.5 px with the 8 coefficients (0.05 degrees at f = 536 px). A rotation turned the wrong way is 0.62 off.
     t = np.array(summary["stereo"]["t_right_from_left"])
-    np.testing.assert_allclose(t, [-3.344, 0.042, 0.053], atol=0.02)  # squares: the pair's relative pose
-    assert summary["stereo"]["rotation_deg"] < 1.0
+    np.testing.assert_allclose(t, ref["stereo_fix_intrinsic"]["T_squares"], atol=0.02)
+    R_ref = np.array(ref["stereo_fix_intrinsic"]["R"])
+    assert summary["stereo"]["rotation_deg"] == pytest.approx(rotation_deg(R_ref), abs=0.03)
+    left, right = json.loads((out / "cameras.json").read_text())["cameras"]
+    np.testing.assert_array_equal(left["R"], np.eye(3))  # the left camera is the world
+    np.testing.assert_array_equal(left["t"], np.zeros(3))
+    np.testing.assert_allclose(right["t"], t, rtol=1e-12)
+    assert rotation_deg(np.array(right["R"]) @ R_ref.T) < 0.08
     mrcal_fx = summary["mrcal"]["fx"][0]
-    assert abs(mrcal_fx / left["fx"] - 1) < 0.01  # mrcal agrees on the focal length within 1 %
+    assert abs(mrcal_fx / summary["cameras"]["left"]["fx"] - 1) < 0.01  # mrcal agrees on the focal length within 1 %
     assert summary["mrcal"]["method"] == "mrcal.optimize"  # seeded with the OpenCV solution
     assert summary["mrcal"]["rms_px"] / 2**0.5 < 0.15  # per coordinate, as mrcal counts it, after its outlier rejection
     assert (out / "report" / "crossvalidation.png").exists() and (out / "report" / "residuals.png").exists()
     assert (out / "report" / "opencv_vs_mrcal.png").exists()
+
+
+def test_calibrate_images_finds_the_rendered_pair(rendered, rendered_cli):
+    """The command on images of known cameras (no ../shared needed): intrinsics, the pair's pose, the capture with
+    no board named, the figures."""
+    (left, right), _, _ = rendered
+    out, summary = rendered_cli
+    # measured: fx, fy within 0.03 %, cx, cy within 0.64 px (12 captures of a board filling a fifth of the image
+    # leave the principal point the least certain), RMS 0.065 / 0.060 px (the renderer's corners: 0.065 px)
+    for truth in (left, right):
+        cam = summary["cameras"][truth.id]
+        assert cam["fx"] == pytest.approx(truth.K[0, 0], rel=1e-3) and cam["fy"] == pytest.approx(truth.K[1, 1], rel=1e-3)
+        assert cam["cx"] == pytest.approx(truth.K[0, 2], abs=1.5) and cam["cy"] == pytest.approx(truth.K[1, 2], abs=1.5)
+        assert cam["rms_px"] < 0.1 and cam["views"] == 12
+        assert cam["no_corners"] == ["099"]  # listed, not dropped silently
+    # the right camera in the left camera's frame: measured 0.2 mm and 0.06 degrees off
+    np.testing.assert_allclose(summary["stereo"]["t_right_from_left"], right.t, atol=1e-3)
+    assert summary["stereo"]["rotation_deg"] == pytest.approx(rotation_deg(right.R), abs=0.15)
+    published = json.loads((out / "cameras.json").read_text())["cameras"]
+    assert rotation_deg(np.array(published[1]["R"]) @ right.R.T) < 0.15
+    assert summary["mrcal"]["method"] == "mrcal.optimize" and summary["mrcal"]["fx"] == pytest.approx([600, 610], rel=2e-3)
+    assert {p.name for p in (out / "report").glob("*.png")} >= {"crossvalidation.png", "residuals.png", "coverage.png",
+                                                                  "rig.png", "opencv_vs_mrcal.png"}
 
 
 def test_mrcal_tool_and_module_agree_on_the_left_camera(monkeypatch):
@@ -70,24 +234,66 @@ def test_mrcal_tool_and_module_agree_on_the_left_camera(monkeypatch):
     assert fallback.method == "mrcal-calibrate-cameras" and fallback.cameras[0].K[0, 0] == pytest.approx(533.85, abs=0.1)
 
 
-def test_exports_round_trip(stereo):
-    from calibration.exports import read_cameramodel, read_cameras_json, read_colmap, read_opencv_yaml
-
-    out, _ = stereo
-    base = read_cameras_json(out / "cameras.json")
-    rng = np.random.default_rng(0)
-    points = np.column_stack([rng.uniform(-3, 3, 50), rng.uniform(-2, 2, 50), rng.uniform(8, 30, 50)])
-    for other in (read_opencv_yaml(out / "cameras.yaml"), read_colmap(out / "colmap"),
-                  [read_cameramodel(out / f"{c.id}.cameramodel", c.id) for c in base]):
-        for a, b in zip(base, other):
-            assert a.id == b.id
-            np.testing.assert_allclose(b.project(points), a.project(points), atol=1e-6)
+def assert_colmap_holds(folder: Path, cameras: list[Camera]) -> None:
+    """A COLMAP model read by COLMAP's own reader (pycolmap), checked against the cameras themselves, not through
+    the project's reader (which shares the writer's conventions): FULL_OPENCV params fx fy cx+0.5 cy+0.5 k1 k2 p1 p2
+    k3 k4 k5 k6 (COLMAP's pixel centres are at +0.5), each image's pose the camera's R and t (world to camera), and
+    COLMAP's projection of points in view the camera's, plus 0.5 px."""
     import pycolmap
 
-    rec = pycolmap.Reconstruction(str(out / "colmap"))
-    assert sorted(img.name for img in rec.images.values()) == ["left.png", "right.png"]
-    cam = rec.cameras[1]
-    assert cam.model.name == "FULL_OPENCV" and cam.params[0] == pytest.approx(base[0].K[0, 0])
+    rec = pycolmap.Reconstruction(str(folder))
+    images = {img.name: img for img in rec.images.values()}
+    assert sorted(images) == sorted(f"{c.id}.png" for c in cameras)
+    rng = np.random.default_rng(0)
+    for c in cameras:
+        img = images[f"{c.id}.png"]
+        cam = rec.cameras[img.camera_id]
+        assert cam.model.name == "FULL_OPENCV" and (cam.width, cam.height) == (c.width, c.height)
+        dist = np.zeros(8)
+        dist[:len(c.dist)] = c.dist
+        np.testing.assert_allclose(cam.params, [c.K[0, 0], c.K[1, 1], c.K[0, 2] + 0.5, c.K[1, 2] + 0.5, *dist],
+                                   rtol=1e-11, atol=1e-14)
+        pose = img.cam_from_world()
+        np.testing.assert_allclose(pose.rotation.matrix(), c.R, atol=1e-11)
+        np.testing.assert_allclose(pose.translation, c.t, atol=1e-11)
+        np.testing.assert_allclose(img.projection_center(), c.centre, atol=1e-10)
+        pixels = rng.uniform([0, 0], [c.width, c.height], (50, 2))
+        cam_points = c.unproject(pixels) * rng.uniform(0.3, 3, (50, 1))
+        world = (cam_points - c.t) @ c.R  # x_cam = R x_world + t
+        colmap_px = cam.img_from_cam(np.column_stack([world, np.ones(50)]) @ pose.matrix().T)
+        np.testing.assert_allclose(colmap_px, c.project(world) + 0.5, atol=1e-6)
+        np.testing.assert_allclose(colmap_px, pixels + 0.5, atol=1e-6)
+
+
+@pytest.mark.parametrize("calibration", ["rendered_cli", "stereo"])
+def test_exports_round_trip(calibration, request):
+    """Every export of `calibrate-images` projects as cameras.json does; the COLMAP one as COLMAP reads it."""
+    from calibration.exports import read_cameramodel, read_cameras_json, read_colmap, read_opencv_yaml
+
+    out, _ = request.getfixturevalue(calibration)
+    base = read_cameras_json(out / "cameras.json")
+    assert [c.id for c in base] == ["left", "right"]
+    rng = np.random.default_rng(0)
+    for c in base:  # points in front of each camera, where its distortion is meant to hold
+        cam_points = c.unproject(rng.uniform([0, 0], [c.width, c.height], (50, 2))) * rng.uniform(0.3, 30, (50, 1))
+        points = (cam_points - c.t) @ c.R
+        for other in (read_opencv_yaml(out / "cameras.yaml"), read_colmap(out / "colmap"),
+                      [read_cameramodel(out / f"{b.id}.cameramodel", b.id) for b in base]):
+            (same,) = [o for o in other if o.id == c.id]
+            np.testing.assert_allclose(same.project(points), c.project(points), atol=1e-6)
+    assert_colmap_holds(out / "colmap", base)
+
+
+@pytest.mark.parametrize("coefficients", [4, 5, 8])
+def test_colmap_export_as_colmap_reads_it(tmp_path, coefficients):
+    """Cameras turned and placed away from the origin (a sign or order error in R, t, the quaternion or the
+    half-pixel shift shows), each lens model that FULL_OPENCV holds."""
+    from calibration.exports import write_colmap
+
+    cameras = [_camera(coefficients), _camera(coefficients)]
+    cameras[1].id, cameras[1].R, cameras[1].t = "d", R_from_axis_angle(np.array([-0.4, 2.5, 0.3])), np.array([0.4, 0.1, 1.5])
+    write_colmap(tmp_path / "colmap", cameras)
+    assert_colmap_holds(tmp_path / "colmap", cameras)
 
 
 def test_camera_jacobian_matches_finite_differences():
@@ -147,28 +353,28 @@ def test_demo_rig_meets_the_ground_truth_targets():
     assert errors["ray_err_deg"] < 0.02
 
 
-def _images(tmp_path: Path, n: int) -> list[str]:
-    data = shared_dataset("opencv-stereo-chessboard")
-    return sorted(str(p) for p in data.glob("left*.jpg"))[:n]
+def _images(rendered, n: int) -> list[str]:
+    """n rendered board images of one camera (OpenCV's sample is not needed to refuse bad input)."""
+    return [str(p) for p in list(rendered[2]["left"].values())[:n]]
 
 
-def test_too_few_captures(tmp_path):
-    proc = facestudio("calibrate-images", "--board", "chessboard:9x6:1m", "--out", str(tmp_path / "o"), *_images(tmp_path, 3),
+def test_too_few_captures(tmp_path, rendered):
+    proc = facestudio("calibrate-images", "--board", RENDERED_BOARD, "--out", str(tmp_path / "o"), *_images(rendered, 3),
                       check=False)
     assert proc.returncode == 2 and "camera camera: only 3 usable board captures (need 4" in proc.stderr
 
 
-def test_differing_image_sizes(tmp_path):
-    images = _images(tmp_path, 6)
+def test_differing_image_sizes(tmp_path, rendered):
+    images = _images(rendered, 6)
     small = tmp_path / "left99.jpg"
     cv2.imwrite(str(small), cv2.resize(cv2.imread(images[0]), (320, 240)))
-    proc = facestudio("calibrate-images", "--board", "chessboard:9x6:1m", "--out", str(tmp_path / "o"), *images, str(small),
+    proc = facestudio("calibrate-images", "--board", RENDERED_BOARD, "--out", str(tmp_path / "o"), *images, str(small),
                       check=False)
     assert proc.returncode == 2 and f"{small}: 320x240, but the other images of camera camera are 640x480" in proc.stderr
 
 
-def test_unknown_board_spec(tmp_path):
-    proc = facestudio("calibrate-images", "--board", "charuco:5x7:40mm", "--out", str(tmp_path / "o"), *_images(tmp_path, 5),
+def test_unknown_board_spec(tmp_path, rendered):
+    proc = facestudio("calibrate-images", "--board", "charuco:5x7:40mm", "--out", str(tmp_path / "o"), *_images(rendered, 5),
                       check=False)
     assert proc.returncode == 2 and "board spec 'charuco:5x7:40mm'" in proc.stderr and "examples:" in proc.stderr
 

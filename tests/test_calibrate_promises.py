@@ -1,0 +1,345 @@
+"""What docs/stages/calibrate.md promises, each where it is implemented: the mrcal tool's 10-camera limit and
+the per-camera fallback, the failed-comparison rule and the captures without corners in the stage's report,
+the 12- and 14-coefficient lens models, and the `:legacy` ChArUco layout."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from test_calibrate import (
+    RENDERED_BOARD,
+    pixel_rays,
+    render_board,
+    rendered_board_poses,
+    rendered_pair_cameras,
+    write_rendered_captures,
+)
+
+from calibration import mrcal_backend
+from calibration.boards import Detection, detect, parse_board
+from calibration.camera import Camera
+from calibration.errors import CalibrationError
+from calibration.intrinsics import View, calibrate_intrinsics
+from calibration.mrcal_backend import MAX_CAMERAS, MrcalResult, calibrate_mrcal
+from calibration.poses import R_from_axis_angle, T_from_R_t
+
+# ---- mrcal-calibrate-cameras: at most 10 cameras, then one solve per camera ----
+
+
+def test_the_mrcal_tool_refuses_eleven_cameras(tmp_path):
+    """MAX_CAMERAS is the tool's own limit: 10 globs pass its count check, 11 do not."""
+    if shutil.which(mrcal_backend.TOOL) is None:
+        pytest.skip(f"{mrcal_backend.TOOL} is not installed (make setup installs mrcal)")
+    (tmp_path / "corners.vnl").write_text("# filename x y level\n")
+
+    def tool(cameras: int) -> str:
+        cmd = [mrcal_backend.TOOL, "--corners-cache", str(tmp_path / "corners.vnl"), "--lensmodel", "LENSMODEL_OPENCV4",
+               "--focal", "600", "--object-spacing", "0.025", "--object-width-n", "9", "--object-height-n", "6",
+               "--imagersize", "640", "480", "--outdir", str(tmp_path), *(f"cam{k:03d}-*.png" for k in range(cameras))]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        assert proc.returncode != 0  # an empty corners file is no calibration either way
+        return proc.stdout + proc.stderr
+
+    assert MAX_CAMERAS == 10
+    assert "too many cameras" in tool(MAX_CAMERAS + 1)
+    assert "too many cameras" not in tool(MAX_CAMERAS)
+
+
+def _fake_solves(monkeypatch) -> list[tuple[str, list[str]]]:
+    """Record the calls calibrate_mrcal makes: ('tool' | 'module', camera ids); each camera's result is made
+    from its index k: rms 0.1 k, k + 1 outliers of 100 k points, worst k."""
+    calls: list[tuple[str, list[str]]] = []
+
+    def tool(views, board, size, focal, lensmodel):
+        calls.append(("tool", list(views)))
+        cams = [Camera(c, *size, np.diag([focal, focal, 1.0]), np.zeros(4)) for c in views]
+        k = int(next(iter(views))[1:])
+        return MrcalResult(cams, 0.1 * k, float(k), k + 1, 100 * k, f"log {k}")
+
+    def module(views, board, lensmodel, seed, T_world_board):
+        calls.append(("module", [c.id for c in seed]))
+        return MrcalResult(seed, 0.05, 0.2, 0, 1000, "module", method="mrcal.optimize")
+
+    monkeypatch.setattr(mrcal_backend, "_solve", tool)
+    monkeypatch.setattr(mrcal_backend, "_solve_seeded", module)
+    return calls
+
+
+def _views(n: int) -> dict[str, list[View]]:
+    return {f"c{k + 1}": [View("000", Detection(np.zeros(0, np.int64), np.zeros((0, 2))))] for k in range(n)}
+
+
+def test_more_than_ten_cameras_are_solved_one_by_one_by_the_tool(monkeypatch):
+    calls = _fake_solves(monkeypatch)
+    board = parse_board(RENDERED_BOARD)
+    ten = calibrate_mrcal(_views(10), board, (640, 480), 600.0, "LENSMODEL_OPENCV4")
+    assert calls == [("tool", [f"c{k}" for k in range(1, 11)])] and ten.joint  # one joint solve of all ten
+    calls.clear()
+    eleven = calibrate_mrcal(_views(11), board, (640, 480), 600.0, "LENSMODEL_OPENCV4")
+    assert calls == [("tool", [f"c{k}"]) for k in range(1, 12)]  # each camera alone, in order
+    assert not eleven.joint and eleven.method == "mrcal-calibrate-cameras"  # intrinsics only: no extrinsics
+    assert [c.id for c in eleven.cameras] == [f"c{k}" for k in range(1, 12)]
+    k = np.arange(1, 12)
+    assert eleven.points == (100 * k).sum() and eleven.outliers == (k + 1).sum() and eleven.worst == 11
+    # the RMS over every camera's corners, as one solve would count it
+    assert eleven.rms == pytest.approx(np.sqrt(((0.1 * k) ** 2 * 100 * k).sum() / (100 * k).sum()), rel=1e-12)
+
+
+def test_a_seed_goes_to_the_module_whatever_the_count_and_without_it_to_the_tool(monkeypatch):
+    calls = _fake_solves(monkeypatch)
+    board = parse_board(RENDERED_BOARD)
+    seed = ([Camera(f"c{k}", 640, 480, np.diag([600.0, 600.0, 1.0]), np.zeros(4)) for k in range(1, 13)], {})
+    monkeypatch.setattr(mrcal_backend, "module_available", lambda: True)
+    result = calibrate_mrcal(_views(12), board, (640, 480), 600.0, "LENSMODEL_OPENCV4", seed)
+    assert calls == [("module", [f"c{k}" for k in range(1, 13)])] and result.joint and result.method == "mrcal.optimize"
+    calls.clear()
+    monkeypatch.setattr(mrcal_backend, "module_available", lambda: False)  # no python3-mrcal: the seed is unused
+    result = calibrate_mrcal(_views(12), board, (640, 480), 600.0, "LENSMODEL_OPENCV4", seed)
+    assert calls == [("tool", [f"c{k}"]) for k in range(1, 13)] and not result.joint
+
+
+# ---- the stage: captures without corners in its report; a failed mrcal comparison reported, not published ----
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory) -> Path:
+    """A capture artifact of the rendered pair (session.json, calib/, ground_truth/cameras.json): 8 board captures
+    per camera, and capture 099 of the left camera an image without the board."""
+    from stages.capture.session import Session
+
+    folder = tmp_path_factory.mktemp("capture")
+    cameras = rendered_pair_cameras()
+    files = write_rendered_captures(folder, list(cameras), rendered_board_poses(list(cameras), 8, np.random.default_rng(2)),
+                                    blank=("099",))
+    (folder / "calib" / "right" / "099.png").unlink()
+    Session("actor", 25.0, "m", 1.0, ("left", "right"), (640, 480), RENDERED_BOARD, {},
+            {"left": tuple(f"{n}.png" for n in files["left"]),
+             "right": tuple(f"{n}.png" for n in files["right"] if n != "099")}).save(folder)
+    (folder / "ground_truth").mkdir()
+    (folder / "ground_truth" / "cameras.json").write_text(json.dumps({"cameras": [c.to_json() for c in cameras]}))
+    return folder
+
+
+def run_stage(capture: Path, out: Path, **params):
+    from pipeline.context import InputArtifact, Progress, StageContext
+    from stages.calibrate import run
+
+    out.mkdir()
+    ctx = StageContext("calibrate", {"coefficients": 4, "cross_validate": False, **params},
+                       {"capture": InputArtifact("capture", "k", "d", capture)}, {}, out, logging.getLogger("test"),
+                       Progress())
+    run(ctx)
+    return ctx
+
+
+def blocks(ctx, title: str) -> list[dict]:
+    return [b for b in ctx.report.blocks if b.get("title") == title]
+
+
+def test_the_stage_lists_the_captures_without_corners(capture, tmp_path):
+    """The real stage (OpenCV, the joint rig, the seeded mrcal comparison, the figures) on the rendered pair."""
+    ctx = run_stage(capture, tmp_path / "out")
+    (missing,) = blocks(ctx, "captures where the board was not found")
+    assert missing["kind"] == "table" and missing["rows"] == [{"camera": "left", "captures without corners": "099.png"}]
+    (per_camera,) = blocks(ctx, "per camera")
+    assert {r["camera"]: r["no corners"] for r in per_camera["rows"]} == {"left": 1, "right": 0}
+    detections = json.loads((tmp_path / "out" / "detections.json").read_text())
+    assert detections["left"]["099.png"] == {"ids": [], "corners": []}  # kept, not dropped
+    assert len(detections["left"]) == 9 and len(detections["right"]) == 8
+    # the comparison succeeded: published beside OpenCV's
+    assert ctx.metrics["mrcal_rms_px"] < 0.1 and "mrcal_focal_err_pct" in ctx.metrics
+    (table,) = blocks(ctx, "OpenCV versus mrcal")
+    assert table["kind"] == "table" and table["rows"][1]["backend"] == "mrcal.optimize"
+    assert ctx.metrics["rms_px"] < 0.1 and ctx.metrics["focal_err_pct"] < 0.2
+
+
+@pytest.fixture
+def fake_mrcal(monkeypatch):
+    """calibrate_mrcal replaced: its result is the OpenCV rig itself with the RMS `factor` times OpenCV's, or
+    (factor None) a CalibrationError; the figures are left out (the other test draws them)."""
+    import stages.calibrate.report as report
+
+    state = {"factor": None, "joint": True}
+
+    def fake(views, board, size, focal, lensmodel, seed):
+        cal = seed
+        if state["factor"] is None:
+            raise CalibrationError("mrcal-calibrate-cameras failed (exit 1): no convergence")
+        return MrcalResult(cal.rig.cameras, state["factor"] * cal.rig.rms, 1.0, 3, 100, "fake", joint=state["joint"],
+                           method="fake")
+
+    monkeypatch.setattr(mrcal_backend, "seed_from", lambda cal: cal)
+    monkeypatch.setattr(mrcal_backend, "calibrate_mrcal", fake)
+    for name in ("write_figures", "write_ground_truth_rays", "write_backend_difference"):
+        monkeypatch.setattr(report, name, lambda *a, **k: None)
+    return state
+
+
+@pytest.mark.parametrize("factor, published", [(9.9, True), (10.1, False), (None, False)])
+def test_a_failed_mrcal_comparison_is_reported_not_published(capture, tmp_path, fake_mrcal, factor, published):
+    """An mrcal RMS above ten times OpenCV's, or an mrcal error, is a failed comparison: said in the report, no
+    mrcal_* metrics; the OpenCV cameras are published either way."""
+    fake_mrcal["factor"] = factor
+    ctx = run_stage(capture, tmp_path / "out")
+    failed = blocks(ctx, "OpenCV versus mrcal")
+    assert len(failed) == 1
+    assert {k for k in ctx.metrics if k.startswith("mrcal_")} == (
+        {"mrcal_rms_px", "mrcal_outliers", "mrcal_focal_err_pct", "mrcal_rot_err_deg", "mrcal_trans_err_mm",
+         "mrcal_ray_err_deg"} if published else set())
+    if published:
+        assert failed[0]["kind"] == "table" and ctx.metrics["mrcal_rms_px"] == pytest.approx(9.9 * ctx.metrics["rms_px"])
+    else:
+        assert failed[0]["kind"] == "text" and failed[0]["text"].startswith("The mrcal comparison failed on these captures")
+        assert ("did not converge" if factor else "no convergence") in failed[0]["text"]
+    assert {"rms_px", "focal_err_pct"} <= set(ctx.metrics)
+    assert [c["id"] for c in json.loads((tmp_path / "out" / "cameras.json").read_text())["cameras"]] == ["left", "right"]
+
+
+def test_mrcal_cameras_solved_one_by_one_have_no_pose_metrics(capture, tmp_path, fake_mrcal):
+    fake_mrcal.update(factor=1.0, joint=False)
+    ctx = run_stage(capture, tmp_path / "out")
+    assert {k for k in ctx.metrics if k.startswith("mrcal_")} == {"mrcal_rms_px", "mrcal_outliers", "mrcal_focal_err_pct"}
+
+
+def test_a_failed_mrcal_backend_is_an_error(capture, tmp_path, fake_mrcal):
+    """With backend mrcal the comparison is the published result: its failure fails the stage."""
+    from pipeline.errors import UserError
+
+    fake_mrcal["factor"] = 10.1
+    with pytest.raises(UserError, match="mrcal did not converge on these captures"):
+        run_stage(capture, tmp_path / "out", backend="mrcal")
+
+
+# ---- 12 (thin prism) and 14 (tilted sensor) coefficients ----
+
+K = np.array([[800.0, 0, 321.0], [0, 802.0, 239.0], [0, 0, 1]])
+PRISM = [-0.2, 0.08, 0.001, -0.0007, 0, 0, 0, 0, 0.02, 0.0, -0.015, 0.0]  # k1 k2 p1 p2 k3-k6, s1-s4
+TILT = [*PRISM, 0.05, -0.04]  # tau_x, tau_y (radians)
+
+
+def board_views(dist: list[float], noise_px: float = 0.02, n: int = 20) -> list[View]:
+    """Corners of n tilted views of a 9x6 board through a camera K with `dist`, every one inside the image, with
+    Gaussian noise."""
+    board = parse_board("chessboard:9x6:25mm")
+    obj = board.object_points()
+    rng = np.random.default_rng(0)
+    views = []
+    while len(views) < n:
+        rvec = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.6, 0.6), rng.uniform(-0.4, 0.4)])
+        centre = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.09, 0.09), rng.uniform(0.4, 0.7)])
+        tvec = centre - cv2.Rodrigues(rvec)[0] @ np.array([*np.array(board.size) / 2, 0])
+        px = cv2.projectPoints(obj, rvec, tvec, K, np.array(dist))[0].reshape(-1, 2)
+        if (px > 5).all() and (px < [635, 475]).all():
+            views.append(View(f"{len(views)}", Detection(np.arange(len(obj)), px + rng.normal(0, noise_px, px.shape))))
+    return views
+
+
+def test_twelve_coefficients_solve_the_thin_prism():
+    """On a thin-prism lens the 8-coefficient model cannot reach the noise (0.048 px against 0.028 px); the 12 does
+    (measured 0.0272 px) with s1, s3 within 0.0003 of the truth's 0.02, -0.015 and the principal point within 0.4 px."""
+    board = parse_board("chessboard:9x6:25mm")
+    views = board_views(PRISM)
+    eight = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=8, outlier_sigma=0)
+    twelve = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=12, outlier_sigma=0)
+    assert twelve.camera.model == "opencv12" and len(twelve.camera.dist) == 12
+    print("rms", eight.rms, twelve.rms, "s", twelve.camera.dist[8:], "K", twelve.camera.K)
+    assert eight.rms > 0.04 and twelve.rms < 0.03
+    np.testing.assert_allclose(twelve.camera.dist[8:], PRISM[8:], atol=0.002)
+    np.testing.assert_allclose(twelve.camera.K, K, atol=1.5)
+
+
+def test_fourteen_coefficients_solve_the_sensor_tilt():
+    """On a tilted sensor the 14 coefficients recover the tilt (measured tau 0.056, -0.046 against 0.05, -0.04: the
+    tilt trades with the principal point, 3.6 px off) and fit to the noise (0.0272 px; the 12: 0.0285 px)."""
+    board = parse_board("chessboard:9x6:25mm")
+    views = board_views(TILT)
+    twelve = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=12, outlier_sigma=0)
+    fourteen = calibrate_intrinsics("cam", (640, 480), views, board, coefficients=14, outlier_sigma=0)
+    assert fourteen.camera.model == "opencv14" and len(fourteen.camera.dist) == 14
+    print("rms", twelve.rms, fourteen.rms, "tau", fourteen.camera.dist[12:], "K", fourteen.camera.K)
+    assert fourteen.rms < 0.028 < twelve.rms
+    np.testing.assert_allclose(fourteen.camera.dist[12:], TILT[12:], atol=0.015)
+
+
+@pytest.mark.parametrize("dist", [PRISM, TILT], ids=["12", "14"])
+def test_a_camera_of_twelve_or_fourteen_coefficients_projects_and_unprojects(dist):
+    """Camera's projection, Jacobian and unprojection with the thin-prism and tilt terms (against OpenCV's
+    projectPoints and finite differences), and the exports that hold them exactly."""
+    from calibration.exports import mrcal_lensmodel
+
+    cam = Camera("c", 640, 480, K, np.array(dist), R_from_axis_angle(np.array([0.1, -0.2, 0.05])), np.array([0.05, -0.02, 0.3]))
+    rng = np.random.default_rng(1)
+    pixels = rng.uniform([20, 20], [620, 460], (40, 2))
+    cam_points = cam.unproject(pixels) * rng.uniform(0.5, 2, (40, 1))
+    world = (cam_points - cam.t) @ cam.R
+    np.testing.assert_allclose(cam.project(world), pixels, atol=1e-6)  # unproject inverts project
+    ref = cv2.projectPoints(world, cam.rvec, cam.t, K, np.array(dist))[0].reshape(-1, 2)
+    np.testing.assert_allclose(cam.project(world), ref, atol=1e-9)
+    _, J = cam.project(world, jacobian=True)
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = 1e-6
+        np.testing.assert_allclose(J[:, :, k], (cam.project(world + d) - cam.project(world - d)) / 2e-6, atol=1e-2)
+    assert mrcal_lensmodel(len(dist)) == "LENSMODEL_OPENCV12"  # mrcal's comparison solves the 12 for both
+
+
+@pytest.mark.parametrize("dist", [PRISM, TILT], ids=["12", "14"])
+def test_exports_hold_twelve_and_fourteen_coefficients(tmp_path, dist):
+    from calibration.exports import read_cameras_json, read_opencv_yaml, write_cameras_json, write_opencv_yaml
+
+    cam = Camera("c", 640, 480, K, np.array(dist), R_from_axis_angle(np.array([0.1, -0.2, 0.05])), np.array([0.05, -0.02, 0.3]))
+    write_cameras_json(tmp_path / "cameras.json", [cam])
+    write_opencv_yaml(tmp_path / "cameras.yaml", [cam])
+    for (back,) in (read_cameras_json(tmp_path / "cameras.json"), read_opencv_yaml(tmp_path / "cameras.yaml")):
+        assert back.model == f"opencv{len(dist)}"
+        np.testing.assert_array_equal(back.dist, cam.dist)
+
+
+@pytest.mark.xfail(strict=True, reason="COLMAP's FULL_OPENCV has no thin-prism or tilt terms: write_colmap drops "
+                                       "dist[8:] silently (calibration/exports.py)")
+def test_the_colmap_export_of_a_thin_prism_camera_projects_as_the_camera(tmp_path):
+    from calibration.exports import read_colmap, write_colmap
+
+    cam = Camera("c", 640, 480, K, np.array(PRISM), R_from_axis_angle(np.array([0.1, -0.2, 0.05])), np.array([0.05, -0.02, 0.3]))
+    world = (cam.unproject(np.array([[20.0, 20.0], [600.0, 400.0]])) - cam.t) @ cam.R
+    write_colmap(tmp_path / "colmap", [cam])
+    (back,) = read_colmap(tmp_path / "colmap")
+    np.testing.assert_allclose(back.project(world), cam.project(world), atol=1e-6)
+
+
+# ---- the legacy ChArUco layout ----
+
+
+def test_the_legacy_charuco_layout():
+    """`:legacy` selects OpenCV's layout before 4.6, which differs from the current one on boards with an even
+    number of rows: each layout is found only by its own spec, every corner where the camera projects it."""
+    legacy = parse_board("charuco:6x6:40mm:30mm:DICT_4X4_50:legacy")
+    current = parse_board("charuco:6x6:40mm:30mm:DICT_4X4_50")
+    assert legacy.legacy and not current.legacy and legacy.charuco().getLegacyPattern()
+    assert not current.charuco().getLegacyPattern()
+    assert parse_board(legacy.text) == legacy and legacy.text.endswith(":legacy")
+    np.testing.assert_array_equal(legacy.object_points(), current.object_points())  # same corners, other squares
+    with pytest.raises(CalibrationError, match="unknown option 'mirrored' \\(only 'legacy'\\)"):
+        parse_board("charuco:6x6:40mm:30mm:DICT_4X4_50:mirrored")
+
+    from test_calibrate import MARGIN, PX_PER_M
+
+    cam = Camera("c", 640, 480, np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.zeros(4))
+    R = R_from_axis_angle(np.array([0.3, -0.2, 0.05]))
+    T = T_from_R_t(R, np.array([0, 0, 0.6]) - R @ np.array([*np.array(legacy.size) / 2, 0]))
+    rays = pixel_rays(cam, 2)
+    for printed in (legacy, current):
+        img = render_board(printed.image(PX_PER_M, MARGIN).astype(np.float32), rays, T, (640, 480))
+        other = current if printed is legacy else legacy
+        assert len(detect(other, img)) == 0, printed.text
+        det = detect(printed, img)
+        assert sorted(det.ids.tolist()) == list(range(25)), printed.text
+        truth = cam.project(printed.object_points()[det.ids] @ R.T + T[:3, 3])
+        assert np.linalg.norm(det.corners - truth, axis=1).max() < 0.5  # measured 0.22 / 0.24 px
