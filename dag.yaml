@@ -29,7 +29,7 @@ stages:
       the 68 landmark vertex ids, the texture-space ROI, and optionally a decimated mesh.
     inputs: [capture]
     select:
-      capture: ["rig/**"]
+      capture: ["rig/**", session.json]  # session.json: the recording's units, the rig's unless rig_scale says
     sources:
       rig: {include: ["**"], optional: true}
     params_model: stages.facemodel.params:FacemodelParams

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import yaml
 from conftest import REPO, facestudio, ict_landmarks, shared_dataset
+from test_recording_format import truncate_keeping_index
 
 from stages.capture.session import Session
 
@@ -20,17 +21,27 @@ def _frames(artifact: Path, take: str, cam: str) -> list[Path]:
 
 
 def test_tiny_preset_size_and_metrics(tiny):
-    m = json.loads((tiny.artifact("capture") / "manifest.json").read_text())["metrics"]
+    """docs/stages/capture.md: tiny is 6 cameras, 95 frames, 24 board captures; counted on disk as well."""
+    art = tiny.artifact("capture")
+    m = json.loads((art / "manifest.json").read_text())["metrics"]
     assert m["cameras"] == 6
-    assert 0 < m["frames"] < 100
+    assert m["frames"] == 95
+    assert m["camera_frames"] == 6 * 95
     assert m["board_captures"] == 24
     assert m["board_gt_rms_px"] < 0.3  # OpenCV's ChArUco corners against the projected ground truth
-    session = Session.load(tiny.artifact("capture"))
-    assert session.frames == m["frames"]
-    assert session.to_json() == json.loads((tiny.artifact("capture") / "session.json").read_text())
+    session = Session.load(art)
+    assert session.to_json() == json.loads((art / "session.json").read_text())
+    # the frame store itself, walked from disk: every camera holds 95 frames over the take folders there
+    takes_on_disk = sorted(p.name for p in (art / "frames").iterdir())
+    assert takes_on_disk == sorted(session.takes)
+    cams_on_disk = {c.name for t in takes_on_disk for c in (art / "frames" / t).iterdir()}
+    assert cams_on_disk == set(session.cameras) and len(cams_on_disk) == 6
+    for cam in cams_on_disk:
+        assert sum(len(_frames(art, take, cam)) for take in takes_on_disk) == 95, cam
+        assert len(list((art / "calib" / cam).glob("*.png"))) == 24, cam
     for take, n in session.takes.items():
         for cam in session.cameras:
-            assert len(_frames(tiny.artifact("capture"), take, cam)) == n
+            assert len(_frames(art, take, cam)) == n
 
 
 def test_same_seed_same_digests(tiny, tmp_path):
@@ -149,8 +160,12 @@ BAD = {
     "fps mismatch": (lambda r: _edit_session(r, fps=30), "25 fps, but session.yaml says 30"),
     "resolution mismatch": (lambda r: _edit_session(r, resolution=[640, 480]),
                             "resolution 320x240, but session.yaml says 640x480"),
-    "truncated video": (lambda r: (r / "takes/speech01/eye_p000_l.mp4").write_bytes(
-        (r / "takes/speech01/eye_p000_l.mp4").read_bytes()[:3000]), "eye_p000_l.mp4"),
+    # the first 3,000 bytes: no index left (moov is at the end), so the file cannot be opened at all
+    "unreadable video": (lambda r: (r / "takes/speech01/eye_p000_l.mp4").write_bytes(
+        (r / "takes/speech01/eye_p000_l.mp4").read_bytes()[:3000]), "eye_p000_l.mp4: unreadable video"),
+    # the index moved to the front, the media data cut after 10 packets: the header still says 58 frames
+    "truncated video": (lambda r: truncate_keeping_index(r / "takes/speech01/eye_p000_l.mp4", keep_packets=10),
+                        "eye_p000_l.mp4: decoded 10 frames, but its header says 58: truncated or corrupt video"),
     "duplicate take id": (lambda r: _edit_session(r, takes=["speech01", "expressions01", "Speech01"]),
                           "duplicate take id 'Speech01'"),
     "board spec missing": (lambda r: _edit_session(r, board=None), "no board spec"),

@@ -22,6 +22,7 @@ def _tiny_spec_with(tmp_path: Path, sources: dict, facemodel: dict) -> Path:
 
 
 def test_procedural_rig_model(tiny):
+    from stages.capture.face_rig import load_face_rig
     from stages.facemodel.model import FaceModel
 
     model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
@@ -29,14 +30,21 @@ def test_procedural_rig_model(tiny):
     assert k == 15 and n == len(model.x0)
     flat = model.basis.reshape(k, -1)
     np.testing.assert_allclose(flat @ flat.T, np.eye(k), atol=1e-9)
-    assert model.explained[14] > 0.99  # 16 targets: 15 components leave one target's worth
+    # explained variance from the rig's own targets, not the model's singular values: what the 15 components
+    # leave of them, projected onto the basis, is 1 - explained
+    rig = load_face_rig(tiny.artifact("capture") / "rig")
+    assert model.target_names == list(rig.targets) and len(rig.targets) == 16
+    np.testing.assert_array_equal(model.x0, rig.vertices)
+    D = np.stack([rig.targets[name].ravel() for name in model.target_names])
+    residual = ((D - (D @ flat.T) @ flat) ** 2).sum() / (D**2).sum()
+    manifest = json.loads((tiny.artifact("facemodel") / "manifest.json").read_text())
+    assert manifest["metrics"]["explained_variance"] == pytest.approx(1 - residual, rel=1e-9, abs=1e-12)
+    assert 1 - residual >= 0.9999  # docs/stages/facemodel.md: 16 targets, 15 components explain 99.99 %
     u0, v0, u1, v1 = model.roi
     mouth = model.uvs[model.landmarks[48:68]]
     assert (mouth[:, 0] > u0).all() and (mouth[:, 0] < u1).all() and (mouth[:, 1] > v0).all() and (mouth[:, 1] < v1).all()
     eyes = model.uvs[model.landmarks[36:48]]
     assert (eyes[:, 1] > v1).all()  # the ROI is the lower face
-    manifest = json.loads((tiny.artifact("facemodel") / "manifest.json").read_text())
-    assert manifest["metrics"]["explained_variance"] == pytest.approx(model.explained[14])
     assert set(manifest["inputs"]) == {"capture"}
 
 
@@ -80,17 +88,22 @@ def _write_face_rig(folder: Path, n_targets: int = 2) -> None:
     (folder / "landmarks.json").write_text(json.dumps({"landmarks": [i % 5 for i in range(68)]}))
 
 
-def test_rig_without_uvs_is_unwrapped_by_xatlas(tmp_path):
-    from stages.capture.face_rig import load_face_rig
+def test_rig_without_uvs_is_unwrapped_by_xatlas():
+    """A closed pyramid (no way to unwrap it without cutting): xatlas splits vertices at the seams, and its
+    vertex map takes every new triangle back to the same three 3-D points as the original one."""
     from stages.facemodel.model import atlas
 
-    _write_face_rig(tmp_path / "rig")
-    rig = load_face_rig(tmp_path / "rig")
-    assert rig.uvs is None
-    vmap, faces, uvs = atlas(rig.vertices, rig.faces, tmp_path / "rig" / "neutral.obj")
-    assert len(faces) == 4 and (uvs >= 0).all() and (uvs <= 1).all()
-    np.testing.assert_array_equal(rig.faces.shape, faces.shape)
-    assert set(vmap) == set(range(5))
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [0.5, 0.5, 0.3]], float) * 0.1
+    faces_in = np.array([[0, 1, 4], [1, 3, 4], [3, 2, 4], [2, 0, 4], [0, 2, 1], [1, 2, 3]])  # sides and base
+    vmap, faces, uvs = atlas(vertices, faces_in, Path("neutral.obj"))
+    assert len(vmap) == len(uvs) > len(vertices)  # split at seams
+    assert set(vmap.tolist()) == set(range(5))
+    np.testing.assert_array_equal(vmap[faces], faces_in)  # triangle for triangle, corner for corner
+    np.testing.assert_array_equal(vertices[vmap][faces], vertices[faces_in])  # the same 3-D points
+    assert (uvs >= 0).all() and (uvs <= 1).all()
+    a, b = uvs[faces[:, 1]] - uvs[faces[:, 0]], uvs[faces[:, 2]] - uvs[faces[:, 0]]
+    area = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    assert (np.abs(area) > 1e-6).all()  # no triangle collapsed in the atlas
 
 
 def test_xatlas_failure_is_a_clear_error(tmp_path, monkeypatch):

@@ -133,7 +133,11 @@ def _video_info(path: Path) -> tuple[int, float, tuple[int, int]]:
 
 
 def _frames_of(path: Path) -> list[Path]:
-    return sorted(p for p in path.iterdir() if p.suffix.lower() == ".png")
+    """A PNG take's frames in the order of the numbers in their names (2.png before 10.png, padded or not)."""
+    def natural(p: Path) -> list:
+        return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", p.name)]
+
+    return sorted((p for p in path.iterdir() if p.suffix.lower() == ".png"), key=natural)
 
 
 @dataclass

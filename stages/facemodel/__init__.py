@@ -18,6 +18,7 @@ from pipeline.errors import UserError
 
 def run(ctx: StageContext) -> None:
     from stages.capture.face_rig import load_face_rig
+    from stages.capture.session import Session
 
     from .model import FaceModel, atlas, decimate, default_roi, pca_basis, transfer
     from .params import FacemodelParams
@@ -28,8 +29,10 @@ def run(ctx: StageContext) -> None:
     folder = source.root if source is not None and source.root is not None else ctx.inputs["capture"].file("rig")
     if not folder.is_dir():
         raise UserError("facemodel: no rig: give the dataset a `rig` source folder, or use a synthetic capture")
+    # the actor's rig comes in the recording's units unless the params say otherwise
+    scale = p.rig_scale if p.rig_scale is not None else Session.load(ctx.inputs["capture"].path).source_units_scale
     face_rig = load_face_rig(folder, neutral=p.rig_neutral, targets=p.rig_targets,
-                             landmarks=p.rig_landmarks or None, scale=p.rig_scale, exclude=tuple(p.rig_exclude))
+                             landmarks=p.rig_landmarks or None, scale=scale, exclude=tuple(p.rig_exclude))
     ctx.log.info("face rig %s: %d vertices, %d faces, %d targets", folder, len(face_rig.vertices), len(face_rig.faces),
                  len(face_rig.targets))
     x0, faces, uvs, targets, landmarks = face_rig.vertices, face_rig.faces, face_rig.uvs, face_rig.targets, face_rig.landmarks

@@ -12,7 +12,8 @@ class FacemodelParams(BaseModel):
     rig_targets: str = Field("targets/*.obj", description="glob of the expression targets")
     rig_exclude: list[str] = Field([], description="target names left out")
     rig_landmarks: list[int] = Field([], description="68 landmark vertex ids; empty: the rig's landmarks.json")
-    rig_scale: float = Field(1.0, gt=0, description="rig units to metres")
+    rig_scale: float | None = Field(
+        None, gt=0, description="rig units to metres; unset: the recording's units (session.yaml `units`, metres by default)")
     roi: list[float] = Field([], description="texture-space ROI [u0, v0, u1, v1]; empty: around the landmarks")
     reduce_faces: int = Field(0, ge=0, description="decimate to this many faces as well (0: no)")
 
