@@ -63,7 +63,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     with _engine(args, observer) as engine:
         try:
             executor = make_executor(args.executor, workers, args.scheduler)
-        except OSError as exc:
+        except (OSError, ValueError, TimeoutError) as exc:  # distributed: ValueError for an address it cannot use
             raise UserError(f"cannot reach the Dask scheduler {args.scheduler}: {exc}") from None
         try:
             with observer:

@@ -87,14 +87,15 @@ ERRORS = {
 SKIP = {("textgrid", "empty label"): "an empty TextGrid interval is a gap, not an error",
         ("textgrid", "negative duration"): "checked below: praatio refuses such a file as unreadable",
         ("textgrid", "overlap"): "checked below: praatio, like Praat, refuses overlapping intervals",
-        ("eaf", "negative duration"): "ELAN cannot store a segment that ends before it starts",
-        ("csv", "outside the take"): "a CSV file states no take duration (the stage checks it against the take)",
-        ("audacity", "outside the take"): "an Audacity track states no duration (the stage checks it)",
-        ("eaf", "outside the take"): "an .eaf file without media states no duration (the stage checks it)"}
+        ("eaf", "negative duration"): "ELAN cannot store a segment that ends before it starts"}
+# A CSV file, an Audacity track and an .eaf file without media state no duration: only the stage knows the take's
+# length (its frames / fps), so "outside the take" is tested there for them (test_the_stage_checks_segments_...).
+NO_DURATION = ("eaf", "csv", "audacity")
+CASES = [(fmt, error) for error in ERRORS for fmt in ("eaf", "textgrid", "csv", "audacity")
+         if not (error == "outside the take" and fmt in NO_DURATION)]
 
 
-@pytest.mark.parametrize("fmt", ["eaf", "textgrid", "csv", "audacity"])
-@pytest.mark.parametrize("error", list(ERRORS))
+@pytest.mark.parametrize("fmt, error", CASES, ids=[f"{e}-{f}" for f, e in CASES])
 def test_each_validation_error_in_each_format(tmp_path, fmt, error):
     if (fmt, error) in SKIP:
         pytest.skip(SKIP[(fmt, error)])
@@ -119,6 +120,135 @@ def test_unreadable_files_are_reported_not_crashed(tmp_path):
     assert report["files"][0]["errors"][0].startswith(f"{negative}: cannot read as textgrid")
     assert "overlap" in report["files"][1]["errors"][0]
     assert report["files"][2]["errors"] == [f"{tmp_path / 'missing.eaf'}: no such file"]
+
+
+def _take_file(fmt: str, folder: Path, take: str, segments: list[tuple[float, float, str]], duration: float = 2.0) -> Path:
+    """A file for one take (the file's stem names the take) with a tier 'phonemes' (an Audacity track's one tier is
+    named after its file, so after the take)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    if fmt == "csv":  # with a tier column, as a recording's CSV needs: without one the tier is named after the file
+        path = folder / f"{take}.csv"
+        path.write_text("start,end,label,tier\n" + "".join(f"{a},{b},{t},phonemes\n" for a, b, t in segments))
+        return path
+    written = _write(fmt, folder, segments, duration)
+    return written.rename(folder / f"{take}{written.suffix}")
+
+
+def _run_annotations_stage(tmp_path: Path, files: list[Path], takes: dict[str, int], fps: float = 25.0,
+                           **params: object) -> dict:
+    """The annotations stage's own run(ctx), on a capture folder holding session.json and these files, without the
+    engine or the capture stage; returns sequences.json, or raises the stage's UserError."""
+    import logging
+
+    from pipeline.context import InputArtifact, Progress, StageContext
+    from pipeline.sources import SourceSet
+    from stages.annotations import run
+    from stages.annotations.params import AnnotationsParams
+    from stages.capture.session import Session
+
+    capture, out = tmp_path / "capture", tmp_path / "out"
+    (capture / "annotations").mkdir(parents=True)
+    out.mkdir()
+    Session("actor", fps, "m", 1.0, ("cam0",), (64, 48), "chessboard:9x6:25mm", takes, {}).save(capture)
+    for path in files:
+        shutil.copy(path, capture / "annotations" / path.name)
+    ctx = StageContext(stage="annotations", params=AnnotationsParams(**params).model_dump(mode="json"),
+                       inputs={"capture": InputArtifact("capture", "k", "d", capture)},
+                       sources={"label_table": SourceSet("label_table", REPO / "datasets", {})},
+                       out_dir=out, log=logging.getLogger("test.annotations"), progress=Progress())
+    run(ctx)
+    return json.loads((out / "sequences.json").read_text())
+
+
+@pytest.mark.parametrize("fmt", [*NO_DURATION, "textgrid"])
+def test_the_stage_checks_segments_against_the_take(tmp_path, fmt):
+    """A file that states no duration (or, for a TextGrid, a longer one than the take) is checked against the take's
+    own length, frames / fps: 50 frames at 25 fps end at 2 s, so a segment to 2.4 s is outside; 100 frames hold it."""
+    from pipeline.errors import UserError
+    from stages.labels import load_label_table
+
+    segments, expected = ERRORS["outside the take"]  # (0.0, 0.2, m), (1.8, 2.4, a)
+    path = _take_file(fmt, tmp_path / "files", "speech01", segments, duration=3.0)  # a TextGrid declaring 3 s
+    tier = "phonemes"  # an Audacity track's one tier, named after its file (the take), is read as the viseme tier
+    with pytest.raises(UserError) as refused:
+        _run_annotations_stage(tmp_path / "short", [path], {"speech01": 50})
+    said = str(refused.value)
+    assert said.startswith("1 annotation problems:"), said
+    assert f"annotations/{path.name}: tier {tier!r} at 1.800 s: segment 1.800-2.400 s {expected}" in said, said
+    sequences = _run_annotations_stage(tmp_path / "long", [path], {"speech01": 100})  # 4 s: inside
+    table = load_label_table(REPO / "datasets" / "visemes.yaml")
+    m, a = (table.label_id(table.map_label(x)) for x in ("m", "a"))
+    assert [q["segments"] for q in sequences["takes"]["speech01"]["sequences"]] == [[[0, 5, m]], [[45, 60, a]]]
+
+
+def test_a_run_lists_every_annotation_problem(tmp_path):
+    """Three problems in two takes (two in one file, one in another): the run stops with all three, not the first."""
+    from pipeline.errors import UserError
+
+    files = [_take_file("csv", tmp_path, "take01", [(0.0, 0.24, "m"), (0.2, 0.4, "Q2")]),  # an overlap, an unknown label
+             _take_file("eaf", tmp_path, "take02", [(0.0, 0.2, "m"), (1.8, 2.4, "a")]),  # past the end of its 2 s take
+             _take_file("textgrid", tmp_path, "take03", [(0.0, 0.2, "m"), (0.2, 0.4, "a")])]  # nothing wrong
+    with pytest.raises(UserError) as refused:
+        _run_annotations_stage(tmp_path / "run", files, {"take01": 50, "take02": 50, "take03": 50})
+    said = str(refused.value)
+    assert said.startswith("3 annotation problems:"), said
+    assert "take01.csv: tier 'phonemes' at 0.200 s: overlaps the segment 'm' (0.000-0.240 s)" in said, said
+    assert "take01.csv: tier 'phonemes' at 0.200 s: unknown label 'Q2' (closest known label: 'Q')" in said, said
+    assert "take02.eaf: tier 'phonemes' at 1.800 s: segment 1.800-2.400 s lies outside the take (0 .. 2.000 s)" in said
+    assert "take03" not in said
+
+
+def test_a_run_lists_an_unknown_take_with_the_other_problems(tmp_path):
+    """The first run of test_annotation_problems_in_a_run_name_the_file, in small: a file for no take and an unknown
+    label in a real take are two problems, and the run should list both at once."""
+    from pipeline.errors import UserError
+
+    files = [_take_file("csv", tmp_path, "speech01", [(0.0, 0.2, "m"), (0.2, 0.4, "Qx")]),
+             _take_file("csv", tmp_path, "nosuchtake", [(0.0, 0.2, "m"), (0.2, 0.4, "a")])]
+    with pytest.raises(UserError) as refused:
+        _run_annotations_stage(tmp_path / "run", files, {"speech01": 50})
+    said = str(refused.value)
+    assert said.startswith("2 annotation problems:"), said
+    assert "nosuchtake.csv: no take 'nosuchtake'" in said, said
+    assert "speech01.csv: tier 'phonemes' at 0.200 s: unknown label 'Qx'" in said, said
+
+
+def test_times_round_to_the_nearest_frame_boundary():
+    """frame = floor(t * fps + 0.5), tried off the grid: just below and above each half-frame boundary, on it (where
+    t * fps is exactly k + 0.5 in floating point, rounding half up, not to even) and on the frame times themselves."""
+    from stages.annotations.importer import frame_of
+
+    tried = 0
+    for fps in (24.0, 25.0, 29.97, 30.0, 60.0):
+        for k in range(0, 40):
+            half = (k + 0.5) / fps
+            assert frame_of(half - 1e-6, fps) == k, (fps, k)
+            assert frame_of(half + 1e-6, fps) == k + 1, (fps, k)
+            assert frame_of(k / fps, fps) == k, (fps, k)
+            if half * fps == k + 0.5:  # exactly on the boundary: half up (Python's round() would give the even k)
+                assert frame_of(half, fps) == k + 1, (fps, k)
+                tried += k % 2 == 0
+    assert tried >= 10  # enough exact half-frame times with an even k, where half-up and half-to-even differ
+
+
+def test_segments_cover_the_frames_their_rounded_times_name():
+    """build_sequences, the stage's own mapping, at 25 fps on times off the grid: [t0, t1) covers frame(t0) ..
+    frame(t1) - 1, where frame() rounds to the nearest boundary (half up), neither truncating nor rounding to even."""
+    from stages.annotation_files import AnnotationFile, Segment, Tier
+    from stages.annotations.importer import TierSettings, build_sequences
+    from stages.labels import load_label_table
+
+    table = load_label_table(REPO / "datasets" / "visemes.yaml")
+    assert 0.1 * 25 == 2.5  # 0.1 s is exactly on a half-frame boundary at 25 fps in floating point
+    tier = Tier("phonemes", "interval", [
+        Segment(0.0599, 0.1, "m"),     # 1.4975 -> 1 (up, not truncated), 2.5 -> 3 (half up, not to even): frames 1, 2
+        Segment(0.1, 0.1801, "a"),     # 2.5 -> 3, 4.5025 -> 5: frames 3, 4
+        Segment(0.2599, 0.3401, "E"),  # 6.4975 -> 6, 8.5025 -> 9: frames 6, 7, 8
+    ])
+    sequences, labels = build_sequences("t", AnnotationFile(Path("t.csv"), "csv", [tier]), table, TierSettings(), 25.0, 12)
+    m, a, e = (table.label_id(table.map_label(x)) for x in ("m", "a", "E"))
+    assert labels.tolist() == [-1, m, m, a, a, -1, e, e, e, -1, -1, -1]
+    assert [(q.start, q.end, q.segments) for q in sequences] == [(1, 5, [(1, 3, m), (3, 5, a)]), (6, 9, [(6, 9, e)])]
 
 
 def test_foreign_files_read_with_unmapped_labels(tmp_path):
@@ -231,8 +361,6 @@ def test_annotation_problems_in_a_run_name_the_file(tiny, tmp_path):
     shutil.copy(tg, rec / "annotations" / "nosuchtake.csv")
     proc = facestudio("run", "--dataset", str(rec / "dataset.yaml"), "--store", str(tmp_path / "s"), check=False)
     assert proc.returncode == 2
+    assert "2 annotation problems" in proc.stderr  # both at once, the file for no take among them
     assert "nosuchtake.csv: no take 'nosuchtake'" in proc.stderr
-    (rec / "annotations" / "nosuchtake.csv").unlink()
-    proc = facestudio("run", "--dataset", str(rec / "dataset.yaml"), "--store", str(tmp_path / "s"), check=False)
-    assert proc.returncode == 2
     assert "speech01.TextGrid: tier 'phonemes' at" in proc.stderr and "unknown label 'Qx'" in proc.stderr

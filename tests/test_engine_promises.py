@@ -207,3 +207,12 @@ def test_an_existing_dask_scheduler_runs_the_chunks(toy, tmp_path, monkeypatch, 
     assert sorted(here) == ["final", "ingest", "side", "square", "summary"]
     chunks = worker_log.read_text().splitlines()
     assert len(chunks) == 6 and all(line.startswith("square.chunk takes/") for line in chunks), chunks
+
+
+def test_an_unusable_scheduler_address_is_one_clear_error(toy):
+    """An address distributed cannot use (an in-process one, from another process) is exit 2 and one message."""
+    proc = toy.fs("run", "--dataset", str(toy.spec), "--store", str(toy.store), "--executor", "dask",
+                  "--scheduler", "inproc://nowhere", check=False, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert "cannot reach the Dask scheduler inproc://nowhere" in proc.stderr
+    assert "Traceback" not in proc.stderr

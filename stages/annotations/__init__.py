@@ -29,13 +29,23 @@ def _annotation_files(ctx: StageContext) -> dict[str, list[Path]]:
     return by_take
 
 
+def _with_viseme_tier(af, take: str, viseme_tier: str):
+    """A file with one unnamed track (an Audacity label track, whose tier is named after the file, i.e. the take)
+    read as the viseme tier."""
+    from dataclasses import replace
+
+    if len(af.tiers) == 1 and af.tiers[0].name == take and af.tier(viseme_tier) is None:
+        return replace(af, tiers=[replace(af.tiers[0], name=viseme_tier)])
+    return af
+
+
 def run(ctx: StageContext) -> None:
     from stages.annotation_files import read_annotations
     from stages.capture.session import Session
     from stages.labels import load_label_table
 
     from .artifact import LabelledTakes, TakeLabels
-    from .importer import TierSettings, build_sequences, check_file, diff_sequences
+    from .importer import Problem, TierSettings, build_sequences, check_file, diff_sequences
     from .params import AnnotationsParams
     from .report import write_report
 
@@ -45,22 +55,23 @@ def run(ctx: StageContext) -> None:
     fps, takes = session.fps, session.takes
     settings = TierSettings(p.viseme_tier, p.expression_tier, p.word_tier, p.alphabet)
     files = _annotation_files(ctx)
-    unknown = sorted(set(files) - set(takes))
-    if unknown:
-        raise UserError(f"{files[unknown[0]][0]}: no take {unknown[0]!r} in this recording (takes: {', '.join(takes)})")
+    # every problem of every file is listed at once (docs/stages/annotations.md), a file for no take among them
+    problems = [Problem(str(files[name][0]), "", None, f"no take {name!r} in this recording (takes: {', '.join(takes)})")
+                for name in sorted(set(files) - set(takes))]
     rank = {ext.lower(): i for i, ext in enumerate(p.prefer)}
     out: dict[str, TakeLabels] = {}
-    problems = []
     for take, frames in takes.items():
         candidates = sorted(files.get(take, []), key=lambda f: rank.get(f.suffix.lower().lstrip("."), len(rank)))
         if not candidates:
             ctx.log.warning("take %s has no annotation file", take)
             continue
-        af = read_annotations(candidates[0])
+        af = _with_viseme_tier(read_annotations(candidates[0]), take, settings.viseme_tier)
         if af.tier(settings.viseme_tier) is None and af.tier(settings.expression_tier) is None:
             names = ", ".join(t.name for t in af.tiers) or "none"
-            raise UserError(f"{af.path}: no tier {settings.viseme_tier!r} or {settings.expression_tier!r} (tiers: {names}); "
-                            "name the right tiers in the annotations params viseme_tier / expression_tier")
+            problems.append(Problem(str(af.path), "", None,
+                                    f"no tier {settings.viseme_tier!r} or {settings.expression_tier!r} (tiers: {names}); "
+                                    "name the right tiers in the annotations params viseme_tier / expression_tier"))
+            continue
         found = check_file(af, table, [settings.viseme_tier, settings.expression_tier], settings.alphabet,
                            fps=fps, duration=frames / fps)
         problems += found

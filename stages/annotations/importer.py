@@ -29,6 +29,8 @@ class Problem:
     message: str
 
     def __str__(self) -> str:
+        if not self.tier:  # a problem of the whole file
+            return f"{self.file}: {self.message}"
         where = f"tier {self.tier!r}" + (f" at {self.time:.3f} s" if self.time is not None else "")
         return f"{self.file}: {where}: {self.message}"
 
