@@ -92,17 +92,41 @@ def _rotation(q: np.ndarray) -> np.ndarray:
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+# COLMAP's FULL_OPENCV: fx fy cx cy and OpenCV's first 8 coefficients; the terms after them it cannot hold
+COLMAP_COEFFICIENTS = 8
+BEYOND_COLMAP = ("s1", "s2", "s3", "s4", "tau_x", "tau_y")  # OpenCV's coefficients 8-13: thin prism, sensor tilt
+
+
+def colmap_refusal(cameras: list[Camera]) -> str | None:
+    """Why COLMAP's FULL_OPENCV cannot hold these cameras (each camera named, with its non-zero terms beyond the
+    8 coefficients), or None where it holds every one exactly."""
+    held = []
+    for c in cameras:
+        extra = [BEYOND_COLMAP[k] for k in np.flatnonzero(c.dist[COLMAP_COEFFICIENTS:])]
+        if extra:
+            held.append(f"camera {c.id}'s {c.model} ({' '.join(extra)} non-zero)")
+    if not held:
+        return None
+    return (f"COLMAP's FULL_OPENCV has {COLMAP_COEFFICIENTS} coefficients (k1 k2 p1 p2 k3 k4 k5 k6), no thin-prism "
+            f"or tilt terms: it cannot hold {', '.join(held)}")
+
+
 def write_colmap(folder: Path, cameras: list[Camera]) -> None:
     """A COLMAP sparse model (text): FULL_OPENCV cameras, one image per camera, no points.
 
-    COLMAP's pixel convention puts pixel centres at +0.5, so principal points shift by 0.5.
+    COLMAP's pixel convention puts pixel centres at +0.5, so principal points shift by 0.5. Cameras with
+    non-zero thin-prism or tilt terms are refused before anything is written (dropping them would give a
+    model that projects differently); 12 or 14 coefficients whose extra terms are zero export exactly.
     """
+    refusal = colmap_refusal(cameras)
+    if refusal is not None:
+        raise CalibrationError(f"{folder}: {refusal}")
     folder.mkdir(parents=True, exist_ok=True)
     cams = ["# Camera list: CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]"]
     imgs = ["# Image list: IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME", "# POINTS2D"]
     for i, c in enumerate(cameras, start=1):
-        d = np.zeros(8)
-        d[:min(8, len(c.dist))] = c.dist[:8]
+        d = np.zeros(COLMAP_COEFFICIENTS)
+        d[:min(COLMAP_COEFFICIENTS, len(c.dist))] = c.dist[:COLMAP_COEFFICIENTS]  # the rest is zero (checked above)
         k1, k2, p1, p2, k3, k4, k5, k6 = d
         params = [c.K[0, 0], c.K[1, 1], c.K[0, 2] + 0.5, c.K[1, 2] + 0.5, k1, k2, p1, p2, k3, k4, k5, k6]
         cams.append(f"{i} FULL_OPENCV {c.width} {c.height} " + " ".join(f"{v:.12g}" for v in params))

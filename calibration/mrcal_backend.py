@@ -184,3 +184,11 @@ def _solve(views: dict[str, list[View]], board: BoardSpec, size: tuple[int, int]
     worst = float(worst_match.group(1)) if worst_match else float("nan")
     m = re.search(r"Noutliers: (\d+) out of (\d+)", log)
     return MrcalResult(cameras, rms, worst, int(m.group(1)) if m else 0, int(m.group(2)) if m else 0, log)
+
+
+def check_mrcal_comparison(mrcal_rms: float, opencv_rms: float) -> None:
+    """The failed-comparison rule of docs/stages/calibrate.md: an mrcal RMS above ten times OpenCV's is a solve
+    that did not converge, not a result (a CalibrationError, like an mrcal error)."""
+    if mrcal_rms > 10 * opencv_rms:
+        raise CalibrationError(f"mrcal did not converge on these captures (RMS {mrcal_rms:.3g} px against "
+                               f"OpenCV's {opencv_rms:.3g} px)")

@@ -202,12 +202,32 @@ def calibrate_rig(results: dict[str, IntrinsicResult], observations: dict[tuple[
     return RigResult(out_cams, boards, residuals, points, float(np.sqrt((r**2).sum(1).mean())), tree)
 
 
+# true centres whose spread off their principal line is below this fraction of the spread along it are one line
+# for the alignment: centre errors of 0.1-0.5 mm a metre would turn the rig about it by half a degree or more
+# (the presets: 0.16 (tiny) to 0.55 (studio))
+COLLINEAR_RTOL = 1e-2
+
+
 def _alignment(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rotation A and centroids (estimate, truth) of the rigid (Kabsch) alignment of the estimated camera
-    centres to the true ones: the world frame is a choice, not an error."""
+    centres to the true ones: the world frame is a choice, not an error.
+
+    Centres on one line (two cameras, or a linear rig) leave the rotation about that line free; then each
+    camera's optical axis and x axis are aligned too, as the points c + s R^T e_z and c + s R^T e_x with s
+    the largest distance of a true centre from their centroid (the rig's size), so that a rig moved as a whole
+    aligns exactly. Other rigs align on the centres alone."""
     ce = np.array([c.centre for c in estimate])
     cg = np.array([truth[c.id].centre for c in estimate])
     me, mg = ce.mean(0), cg.mean(0)
+    spread = np.linalg.svd(cg - mg, compute_uv=False)
+    if len(estimate) < 3 or spread[1] <= COLLINEAR_RTOL * spread[0]:
+        scale = float(np.linalg.norm(cg - mg, axis=1).max()) or 1.0  # one camera: 1 m
+        # rows of R are the camera axes in the world: R^T e_x = R[0], R^T e_z = R[2]
+        axes_e = np.array([c.R[[0, 2]] for c in estimate])
+        axes_g = np.array([truth[c.id].R[[0, 2]] for c in estimate])
+        ce = np.concatenate([ce, (ce[:, None] + scale * axes_e).reshape(-1, 3)])
+        cg = np.concatenate([cg, (cg[:, None] + scale * axes_g).reshape(-1, 3)])
+        me, mg = ce.mean(0), cg.mean(0)
     U, _, Vt = np.linalg.svd((ce - me).T @ (cg - mg))
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     return Vt.T @ D @ U.T, me, mg
@@ -215,7 +235,8 @@ def _alignment(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[np.nda
 
 def world_alignment(estimate: list[Camera], truth: dict[str, Camera]) -> np.ndarray:
     """T_truth_estimate: the 4x4 rigid transform taking the estimated world into the true one (the
-    alignment of the camera centres), to compare anything placed in the estimated world with the truth."""
+    alignment of the camera centres, and of their axes where the centres are one line), to compare anything
+    placed in the estimated world with the truth."""
     A, me, mg = _alignment(estimate, truth)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = A, mg - A @ me
@@ -223,7 +244,7 @@ def world_alignment(estimate: list[Camera], truth: dict[str, Camera]) -> np.ndar
 
 
 def pose_errors(estimate: list[Camera], truth: dict[str, Camera]) -> tuple[float, float]:
-    """Worst rotation (degrees) and camera-centre (mm) error after the rigid alignment of the centres."""
+    """Worst rotation (degrees) and camera-centre (mm) error after the rigid alignment (`_alignment`)."""
     A, me, mg = _alignment(estimate, truth)
     rot, trans = 0.0, 0.0
     for c in estimate:

@@ -1,6 +1,6 @@
 """The ground-truth metrics every calibration target rests on (`calibration.rig.ground_truth_errors`): a rig
 perturbed by known amounts gives exactly those amounts back, and moving the whole rig (a choice of world frame)
-counts for nothing."""
+counts for nothing, a stereo pair's or a line of cameras' too; a rig off one line aligns as it always did."""
 
 from __future__ import annotations
 
@@ -103,10 +103,63 @@ def test_a_rig_moved_as_a_whole_has_no_error():
     assert errors["rot_err_deg"] < 1e-5 and errors["ray_err_deg"] < 1e-5  # arccos near 1: 1e-6 degrees of rounding
 
 
-@pytest.mark.xfail(strict=True, reason="the alignment of two (or collinear) camera centres leaves the rotation about "
-                                       "their line free: calibration/rig.py _alignment")
-def test_a_stereo_pair_moved_as_a_whole_has_no_error():
+def three_on_a_line(truth: dict[str, Camera]) -> dict[str, Camera]:
+    """cam00, cam06 and a third camera (cam03's lens and rotation) at their midpoint: centres on one line."""
+    middle = copy.deepcopy(truth["cam03"])
+    middle.id = "mid"
+    middle.t = -middle.R @ ((truth["cam00"].centre + truth["cam06"].centre) / 2)
+    return {c.id: c for c in (truth["cam00"], truth["cam06"], middle)}
+
+
+@pytest.mark.parametrize("cameras", ["pair", "line"])
+def test_a_stereo_pair_or_a_line_moved_as_a_whole_has_no_error(cameras):
+    """Two centres, or centres on one line, leave the rotation about their line free: the cameras' axes fix it."""
     truth = truth_rig()
-    pair = [truth["cam00"], truth["cam03"]]
-    errors = ground_truth_errors(moved_rig(pair, *GLOBAL), truth)
-    assert errors["rot_err_deg"] < 1e-5 and errors["trans_err_mm"] < 1e-9
+    rig = {"pair": {k: truth[k] for k in ("cam00", "cam03")}, "line": three_on_a_line(truth)}[cameras]
+    errors = ground_truth_errors(moved_rig(list(rig.values()), *GLOBAL), rig)
+    assert errors["focal_err_pct"] == 0 and errors["trans_err_mm"] < 1e-9
+    assert errors["rot_err_deg"] < 1e-5 and errors["ray_err_deg"] < 1e-5
+    np.testing.assert_allclose(world_alignment(moved_rig(list(rig.values()), *GLOBAL), rig),
+                               np.linalg.inv(T_from_R_t(*GLOBAL)), atol=1e-12)
+
+
+def alignment_of_the_centres(estimate: list[Camera], truth: dict[str, Camera]) -> np.ndarray:
+    """world_alignment as it was before the collinear case (the Kabsch fit of the centres alone), verbatim: what
+    every preset's metrics were measured with."""
+    ce = np.array([c.centre for c in estimate])
+    cg = np.array([truth[c.id].centre for c in estimate])
+    me, mg = ce.mean(0), cg.mean(0)
+    U, _, Vt = np.linalg.svd((ce - me).T @ (cg - mg))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    A = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = A, mg - A @ me
+    return T
+
+
+def preset_rig(name: str) -> dict[str, Camera]:
+    """The true cameras of a dataset preset (datasets/<name>.yaml), as calibrate's ground truth draws them."""
+    from pathlib import Path
+
+    import yaml
+
+    from stages.capture.studio import make_camera_rig
+    from stages.capture.synthetic import SyntheticSpec
+
+    params = yaml.safe_load((Path(__file__).resolve().parents[1] / "datasets" / f"{name}.yaml").read_text())["params"]
+    spec = SyntheticSpec.model_validate(params["capture"]["synthetic"])
+    return {c.id: c for c in make_camera_rig(spec.studio, np.random.default_rng(params["capture"].get("seed", 0)))}
+
+
+@pytest.mark.parametrize("rig", ["ring", "demo", "studio", "tiny"])
+def test_a_rig_off_one_line_aligns_on_its_centres_alone_bit_for_bit(rig):
+    """The 12-camera ring perturbed (and each preset's rig), every centre moved by up to a millimetre: the same
+    alignment, to the bit, as the centres' Kabsch fit (the tracking metrics on the 12-camera demo rest on it)."""
+    truth = truth_rig() if rig == "ring" else preset_rig(rig)
+    est = perturbed(truth) if rig == "ring" else moved_rig(list(truth.values()), *GLOBAL)
+    rng = np.random.default_rng(3)
+    for c in est:
+        c.t = c.t + rng.uniform(-1e-3, 1e-3, 3)
+    T = world_alignment(est, truth)
+    np.testing.assert_array_equal(T, alignment_of_the_centres(est, truth))
+    assert np.abs(T - np.linalg.inv(T_from_R_t(*GLOBAL))).max() > 1e-6  # not the move alone: the noise counts

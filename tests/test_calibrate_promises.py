@@ -1,9 +1,11 @@
 """What docs/stages/calibrate.md promises, each where it is implemented: the mrcal tool's 10-camera limit and
-the per-camera fallback, the failed-comparison rule and the captures without corners in the stage's report,
-the 12- and 14-coefficient lens models, and the `:legacy` ChArUco layout."""
+the per-camera fallback, the failed-comparison rule and the captures without corners in the stage's report and
+in calibrate-images' report.html, no COLMAP export (rather than an approximate one) of a lens model it cannot
+hold, the 12- and 14-coefficient lens models, and the `:legacy` ChArUco layout."""
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import shutil
@@ -105,7 +107,8 @@ def test_a_seed_goes_to_the_module_whatever_the_count_and_without_it_to_the_tool
     assert calls == [("tool", [f"c{k}"]) for k in range(1, 13)] and not result.joint
 
 
-# ---- the stage: captures without corners in its report; a failed mrcal comparison reported, not published ----
+# ---- the stage: captures without corners in its report; a failed mrcal comparison reported, not published; ----
+# ---- no colmap/ where FULL_OPENCV cannot hold the lens model ----
 
 
 @pytest.fixture(scope="module")
@@ -217,6 +220,117 @@ def test_a_failed_mrcal_backend_is_an_error(capture, tmp_path, fake_mrcal):
         run_stage(capture, tmp_path / "out", backend="mrcal")
 
 
+def test_a_lens_model_colmap_cannot_hold_skips_the_colmap_export_only(capture, tmp_path, fake_mrcal, caplog):
+    """12 coefficients (their thin-prism terms solved, non-zero): the stage publishes cameras.json, cameras.yaml and
+    the .cameramodel files, and says in its report and log why there is no colmap/, instead of failing."""
+    with caplog.at_level(logging.WARNING):
+        ctx = run_stage(capture, tmp_path / "out", coefficients=12, compare_mrcal=False)
+    out = tmp_path / "out"
+    assert not (out / "colmap").exists()
+    assert {p.name for p in out.iterdir()} >= {"cameras.json", "cameras.yaml", "mrcal", "detections.json"}
+    assert sorted(p.name for p in (out / "mrcal").iterdir()) == ["left.cameramodel", "right.cameramodel"]
+    assert {c["model"] for c in json.loads((out / "cameras.json").read_text())["cameras"]} == {"opencv12"}
+    (note,) = blocks(ctx, "exports")
+    assert note["kind"] == "text" and note["text"].startswith("No colmap/ export (the other exports are written): "
+                                                              "COLMAP's FULL_OPENCV has 8 coefficients")
+    assert "camera left's opencv12 (s1 s2 s3 s4 non-zero), camera right's opencv12" in note["text"]
+    assert any(r.levelname == "WARNING" and "COLMAP export skipped" in r.getMessage() for r in caplog.records)
+
+
+# ---- `facestudio calibrate-images`: the same rules, its report.html ----
+
+
+def run_command(capture: Path, out: Path, *options: str, blank: Path | None = None) -> dict:
+    """calibrate-images (in this process, its own parser) on the capture's images, the left camera's image without
+    the board at `blank` if given; returns the summary it prints."""
+    import argparse
+    import contextlib
+    import io
+
+    from stages.calibrate.cli import add_commands
+
+    parser = argparse.ArgumentParser()
+    commands = add_commands(parser.add_subparsers(dest="command"))
+    lefts = sorted(str(p) for p in (capture / "calib" / "left").glob("*.png"))
+    if blank is not None:
+        shutil.copy(capture / "calib" / "left" / "099.png", blank)
+        lefts = [p for p in lefts if not p.endswith("099.png")] + [str(blank)]
+    rights = sorted(str(p) for p in (capture / "calib" / "right").glob("*.png"))
+    args = parser.parse_args(["calibrate-images", "--board", RENDERED_BOARD, "--out", str(out), *options,
+                              "--pair", *lefts, "--right", *rights])
+    stdout = io.StringIO()
+    with contextlib.redirect_stdout(stdout):
+        assert commands["calibrate-images"](args) == 0
+    return json.loads(stdout.getvalue())
+
+
+@pytest.fixture
+def quick_command(monkeypatch, fake_mrcal):
+    """The command without its cross-validation (its figure is left out with the others): fake_mrcal's state."""
+    import calibration.solve
+
+    monkeypatch.setattr(calibration.solve, "cross_validate", lambda *a, **k: {})
+    return fake_mrcal
+
+
+def test_the_commands_report_lists_the_images_without_corners(capture, tmp_path, quick_command):
+    """report.html names each image without corners by its path, escaped, as summary.json lists its capture."""
+    import html
+
+    blank = tmp_path / "left <099> & 'blank'.png"
+    summary = run_command(capture, tmp_path / "out", "--coefficients", "4", blank=blank)
+    assert summary["cameras"]["left"]["no_corners"] == ["099"] and summary["cameras"]["right"]["no_corners"] == []
+    page = (tmp_path / "out" / "report.html").read_text()
+    assert "<h2>images where the board was not found</h2>" in page
+    assert f"<tr><td>left</td><td>{html.escape(str(blank))}</td></tr>" in page and str(blank) not in page
+    listed = page.split("<h2>images where the board was not found</h2>")[1].split("</table>")[0]
+    assert listed.count("<tr><td>") == 1  # the 16 images with the board are not listed
+
+
+@pytest.mark.parametrize("factor, published", [(9.9, True), (10.1, False), (None, False)])
+def test_the_commands_failed_mrcal_comparison_is_reported_not_published(capture, tmp_path, quick_command, capsys,
+                                                                        factor, published):
+    """The stage's rule in the command: under --compare-mrcal an mrcal error or an RMS above ten times OpenCV's is
+    a failed comparison, said in summary.json, report.html and on stderr; OpenCV's cameras are exported either way."""
+    quick_command["factor"] = factor
+    summary = run_command(capture, tmp_path / "out", "--coefficients", "4", "--compare-mrcal")
+    out = tmp_path / "out"
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert all((out / name).exists() for name in ("cameras.json", "cameras.yaml", "colmap", "left.cameramodel"))
+    assert [c["id"] for c in json.loads((out / "cameras.json").read_text())["cameras"]] == ["left", "right"]
+    page, stderr = (out / "report.html").read_text(), capsys.readouterr().err
+    if published:
+        assert summary["mrcal"]["rms_px"] == pytest.approx(9.9 * summary["stereo"]["rms_px"])
+        assert "failed" not in summary["mrcal"] and "mrcal comparison failed" not in page + stderr
+    else:
+        reason = "mrcal did not converge on these captures" if factor else "mrcal-calibrate-cameras failed (exit 1)"
+        assert set(summary["mrcal"]) == {"failed"} and summary["mrcal"]["failed"].startswith(reason)
+        assert f"<p>The mrcal comparison failed on these captures: {reason}" in page
+        assert f"warning: The mrcal comparison failed on these captures: {reason}" in stderr
+
+
+def test_the_commands_failed_mrcal_backend_is_an_error(capture, tmp_path, quick_command):
+    """With --backend mrcal the mrcal cameras are the result: no result, no exports."""
+    from pipeline.errors import UserError
+
+    quick_command["factor"] = 10.1
+    with pytest.raises(UserError, match="mrcal did not converge on these captures"):
+        run_command(capture, tmp_path / "out", "--coefficients", "4", "--backend", "mrcal")
+    assert not (tmp_path / "out" / "cameras.json").exists()
+
+
+def test_the_command_skips_only_the_colmap_export_of_a_lens_model_colmap_cannot_hold(capture, tmp_path, quick_command,
+                                                                                    capsys):
+    summary = run_command(capture, tmp_path / "out", "--coefficients", "12")
+    out = tmp_path / "out"
+    assert not (out / "colmap").exists()
+    assert all((out / name).exists() for name in ("cameras.json", "cameras.yaml", "left.cameramodel", "right.cameramodel"))
+    reason = summary["skipped_exports"]["colmap"]
+    assert reason.startswith("COLMAP's FULL_OPENCV has 8 coefficients") and "camera left's opencv12" in reason
+    assert f"No colmap/ export (the other exports are written): {reason}" in capsys.readouterr().err
+    assert "<p>No colmap/ export (the other exports are written): COLMAP&#x27;s FULL_OPENCV" in (out / "report.html").read_text()
+
+
 # ---- 12 (thin prism) and 14 (tilted sensor) coefficients ----
 
 K = np.array([[800.0, 0, 321.0], [0, 802.0, 239.0], [0, 0, 1]])
@@ -302,16 +416,27 @@ def test_exports_hold_twelve_and_fourteen_coefficients(tmp_path, dist):
         np.testing.assert_array_equal(back.dist, cam.dist)
 
 
-@pytest.mark.xfail(strict=True, reason="COLMAP's FULL_OPENCV has no thin-prism or tilt terms: write_colmap drops "
-                                       "dist[8:] silently (calibration/exports.py)")
-def test_the_colmap_export_of_a_thin_prism_camera_projects_as_the_camera(tmp_path):
+@pytest.mark.parametrize("dist", [PRISM, TILT], ids=["12", "14"])
+def test_the_colmap_export_refuses_thin_prism_and_tilt_terms(tmp_path, dist):
+    """COLMAP's FULL_OPENCV has 8 coefficients: a camera with thin-prism or tilt terms is refused by name (before
+    anything is written) rather than exported without them; the same models with those terms zero export exactly."""
     from calibration.exports import read_colmap, write_colmap
 
-    cam = Camera("c", 640, 480, K, np.array(PRISM), R_from_axis_angle(np.array([0.1, -0.2, 0.05])), np.array([0.05, -0.02, 0.3]))
-    world = (cam.unproject(np.array([[20.0, 20.0], [600.0, 400.0]])) - cam.t) @ cam.R
-    write_colmap(tmp_path / "colmap", [cam])
+    level = Camera("b", 640, 480, K, np.array(dist, float), R_from_axis_angle(np.array([0.1, -0.2, 0.05])),
+                   np.array([0.05, -0.02, 0.3]))
+    level.dist[8:] = 0
+    cam = copy.deepcopy(level)
+    cam.id, cam.dist = "c", np.array(dist, float)
+    terms = "s1 s3" if len(dist) == 12 else "s1 s3 tau_x tau_y"
+    reason = (f"colmap: COLMAP's FULL_OPENCV has 8 coefficients .*no thin-prism or tilt terms: it cannot hold camera "
+              f"c's opencv{len(dist)} \\({terms} non-zero\\)$")  # camera b, with those terms zero, is not named
+    with pytest.raises(CalibrationError, match=reason):
+        write_colmap(tmp_path / "colmap", [level, cam])
+    assert not (tmp_path / "colmap").exists()
+    world = (level.unproject(np.array([[20.0, 20.0], [600.0, 400.0], [320.0, 240.0]])) - level.t) @ level.R
+    write_colmap(tmp_path / "colmap", [level])
     (back,) = read_colmap(tmp_path / "colmap")
-    np.testing.assert_allclose(back.project(world), cam.project(world), atol=1e-6)
+    np.testing.assert_allclose(back.project(world), level.project(world), atol=1e-9)
 
 
 # ---- the legacy ChArUco layout ----

@@ -3,8 +3,8 @@
 Backends (param `backend`): `opencv` (calibrateCamera per camera, then a joint least-squares over all
 cameras and board poses, see calibration/rig.py) and `mrcal` (mrcal.optimize on the same detections,
 seeded with the OpenCV solution; the mrcal-calibrate-cameras tool where the module is missing).
-Artifact: cameras.json (the project's schema), cameras.yaml (OpenCV), colmap/ (a COLMAP text model),
-mrcal/<camera>.cameramodel (where mrcal has the lens model), detections.json.
+Artifact: cameras.json (the project's schema), cameras.yaml (OpenCV), colmap/ (a COLMAP text model, where
+FULL_OPENCV holds the lens model), mrcal/<camera>.cameramodel (where mrcal has the lens model), detections.json.
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ def _calibrate(ctx: StageContext) -> None:
     from calibration.boards import parse_board
     from calibration.exports import (
         cameramodel_lensmodel,
+        colmap_refusal,
         mrcal_lensmodel,
         write_cameramodel,
         write_cameras_json,
@@ -66,14 +67,12 @@ def _calibrate(ctx: StageContext) -> None:
                else cal.intrinsics[cameras[0].id].worst}
     mrcal = None
     if p.backend == "mrcal" or p.compare_mrcal:
-        from calibration.mrcal_backend import calibrate_mrcal, seed_from
+        from calibration.mrcal_backend import calibrate_mrcal, check_mrcal_comparison, seed_from
 
         focal = float(np.median([r.camera.K[0, 0] for r in cal.intrinsics.values()]))
         try:
             mrcal = calibrate_mrcal(views, board, sizes[cameras[0].id], focal, mrcal_lensmodel(p.coefficients), seed_from(cal))
-            if mrcal.rms > 10 * metrics["rms_px"]:
-                raise CalibrationError(f"mrcal did not converge on these captures (RMS {mrcal.rms:.3g} px against "
-                                       f"OpenCV's {metrics['rms_px']:.3g} px)")
+            check_mrcal_comparison(mrcal.rms, metrics["rms_px"])
         except CalibrationError as exc:
             if p.backend == "mrcal":
                 raise
@@ -112,7 +111,11 @@ def _calibrate(ctx: StageContext) -> None:
     ctx.metrics.update(metrics)
     write_cameras_json(ctx.out_dir / "cameras.json", cameras, {"backend": p.backend, "board": board.text})
     write_opencv_yaml(ctx.out_dir / "cameras.yaml", cameras)
-    write_colmap(ctx.out_dir / "colmap", cameras)
+    no_colmap = colmap_refusal(cameras)  # thin-prism or tilt terms, which FULL_OPENCV has not: the other exports stand
+    if no_colmap is None:
+        write_colmap(ctx.out_dir / "colmap", cameras)
+    else:
+        ctx.log.warning("COLMAP export skipped: %s", no_colmap)
     (ctx.out_dir / "mrcal").mkdir()
     for c in cameras:
         if cameramodel_lensmodel(c.dist) is not None:
@@ -121,6 +124,8 @@ def _calibrate(ctx: StageContext) -> None:
     if any(cameramodel_lensmodel(c.dist) is None for c in cameras):
         ctx.report.text("No mrcal/*.cameramodel of the cameras whose sensor tilt (OpenCV's 14 coefficients) is not "
                         "zero: mrcal has no tilted-sensor lens model.", title="exports")
+    if no_colmap is not None:
+        ctx.report.text(f"No colmap/ export (the other exports are written): {no_colmap}", title="exports")
     if mrcal is not None:
         ctx.report.table([{"backend": "opencv + joint rig", "rms px": metrics["rms_px"] if p.backend != "mrcal" else cal.rig.rms,
                            **{k: metrics.get(k) for k in ("focal_err_pct", "rot_err_deg", "trans_err_mm", "ray_err_deg")}},

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import html
 import json
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -52,6 +53,7 @@ def _calibrate_images(args: argparse.Namespace) -> int:
     from calibration.boards import parse_board
     from calibration.exports import (
         cameramodel_lensmodel,
+        colmap_refusal,
         mrcal_lensmodel,
         write_cameramodel,
         write_cameras_json,
@@ -91,23 +93,37 @@ def _calibrate_images(args: argparse.Namespace) -> int:
         summary["stereo"] = {"rms_px": cal.rig.rms, "t_right_from_left": cameras[1].t.tolist(),
                              "baseline": float(np.linalg.norm(cameras[1].t)),
                              "rotation_deg": float(np.degrees(np.linalg.norm(cameras[1].rvec)))}
+    mrcal_cameras, notes = None, []  # notes: what the report and stderr say beside the results
     if params.backend == "mrcal" or params.compare_mrcal:
-        from calibration.mrcal_backend import calibrate_mrcal, seed_from
+        from calibration.mrcal_backend import calibrate_mrcal, check_mrcal_comparison, seed_from
 
-        m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]), mrcal_lensmodel(params.coefficients),
-                            seed_from(cal))
-        summary["mrcal"] = {"method": m.method, "rms_px": m.rms, "worst_px": m.worst, "outliers": m.outliers, "points": m.points,
-                            "fx": [c.K[0, 0] for c in m.cameras]}
-        if params.backend == "mrcal":
-            cameras = m.cameras
-        mrcal_cameras = m.cameras
-    else:
-        mrcal_cameras = None
+        opencv_rms = cal.rig.rms if cal.rig is not None else cal.intrinsics[cameras[0].id].rms  # the stage's reference
+        try:
+            m = calibrate_mrcal(views, board, sizes[cameras[0].id], float(cameras[0].K[0, 0]),
+                                mrcal_lensmodel(params.coefficients), seed_from(cal))
+            check_mrcal_comparison(m.rms, opencv_rms)
+        except CalibrationError as exc:
+            if params.backend == "mrcal":  # mrcal's cameras are the result: no result, no exports
+                raise
+            # a comparison only: OpenCV's cameras are still published, the failure said instead of mrcal's numbers
+            summary["mrcal"] = {"failed": str(exc)}
+            notes.append(f"The mrcal comparison failed on these captures: {exc}")
+        else:
+            summary["mrcal"] = {"method": m.method, "rms_px": m.rms, "worst_px": m.worst, "outliers": m.outliers,
+                                "points": m.points, "fx": [c.K[0, 0] for c in m.cameras]}
+            if params.backend == "mrcal":
+                cameras = m.cameras
+            mrcal_cameras = m.cameras
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_cameras_json(out / "cameras.json", cameras, {"board": board.text})
     write_opencv_yaml(out / "cameras.yaml", cameras)
-    write_colmap(out / "colmap", cameras)
+    no_colmap = colmap_refusal(cameras)  # thin-prism or tilt terms, which FULL_OPENCV has not: the other exports stand
+    if no_colmap is None:
+        write_colmap(out / "colmap", cameras)
+    else:
+        summary["skipped_exports"] = {"colmap": no_colmap}
+        notes.append(f"No colmap/ export (the other exports are written): {no_colmap}")
     for c in cameras:
         if cameramodel_lensmodel(c.dist) is not None:  # mrcal has no tilted-sensor model
             write_cameramodel(out / f"{c.id}.cameramodel", c)
@@ -118,12 +134,20 @@ def _calibrate_images(args: argparse.Namespace) -> int:
         write_backend_difference(report, cal.cameras, mrcal_cameras)
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{v['fx']:.3f}</td><td>{v['cx']:.3f}</td><td>{v['cy']:.3f}</td>"
                    f"<td>{v['rms_px']:.4f}</td><td>{v['views']}</td></tr>" for k, v in summary["cameras"].items())
+    # the images without corners, by the paths given (listed, not dropped silently: docs/stages/calibrate.md)
+    missing = "".join(f"<tr><td>{html.escape(cam.id)}</td><td>{html.escape(str(cam.images[name]))}</td></tr>"
+                      for cam in cams for name in failed[cam.id])
+    missing = (f"<h2>images where the board was not found</h2><table border=1><tr><th>camera</th><th>image</th></tr>"
+               f"{missing}</table>" if missing else "<p>The board was found in every image.</p>")
+    said = "".join(f"<p>{html.escape(note)}</p>" for note in notes)
     figures = "".join(f'<figure><img src="report/{b["file"]}"><figcaption>{html.escape(b["caption"])}</figcaption></figure>'
                       for b in report.blocks if b["kind"] == "image")
     (out / "report.html").write_text(f"<!doctype html><meta charset='utf-8'><title>calibration</title>"
                                      f"<h1>calibration of {len(cameras)} camera(s), {html.escape(board.text)}</h1>"
                                      f"<table border=1><tr><th>camera</th><th>fx</th><th>cx</th><th>cy</th><th>rms px</th>"
-                                     f"<th>views</th></tr>{rows}</table>{figures}")
+                                     f"<th>views</th></tr>{rows}</table>{missing}{said}{figures}")
+    for note in notes:
+        print(f"warning: {note}", file=sys.stderr)
     print(json.dumps(summary, indent=1))
     return 0
 
