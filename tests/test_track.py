@@ -101,8 +101,10 @@ def test_tiny_preset_track_end_to_end(tiny):
     assert m["tracked_frac"] == 1.0 and m["converged_frac"] > 0.95
     assert m["landmark_rmse_px"] < 2.5
     # the tiny preset's landmarks are coarse (12 training faces, six cameras in one ring: about 1.8 px);
-    # measured 1.0 deg, 1.25 mm, 2.2 mm (the issue's targets are for the demo)
+    # measured 1.1 deg, 1.8 mm, 2.6 mm (the issue's targets are for the demo)
     assert m["rot_err_deg"] < 2.0 and m["trans_err_mm"] < 2.5 and m["vertex_rmse_mm"] < 3.5
+    # the procedural rig's tongue component moves nothing on the face surface: scored apart from blend_rmse
+    assert m["blend_components_hidden"] == 1 and m["blend_components"] + 1 <= 15
     assert m["basis_floor_mm"] < 0.1  # the procedural rig's 16 targets are nearly spanned by 15 components
     art = TrackArtifact.load(tiny.artifact("track"))
     session = json.loads((tiny.artifact("capture") / "session.json").read_text())
@@ -202,3 +204,22 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31:", errors)
     assert errors["full"] < 0.9 * errors["landmarks"]
+
+
+def test_blend_rmse_scores_the_components_the_cameras_see():
+    """component_errors: errors in units of each component's spread over the recording; a component that hardly
+    moves is not scored, one that moves mostly what no camera sees (surface share < 0.5) counts in blend_rmse_all
+    only."""
+    from stages.track.scoring import component_errors
+
+    rng = np.random.default_rng(0)
+    truth = rng.normal(0, 1, (400, 4)) * np.array([2.0, 1.0, 0.5, 1e-4])
+    b = truth + rng.normal(0, 1, truth.shape) * np.array([0.2, 0.1, 0.5, 0.0])  # 0.1, 0.1 and 1.0 spreads off
+    surface = np.array([1.0, 0.9, 0.02, 1.0])  # the third component moves the tongue
+    blend = component_errors(b, truth, surface)
+    assert blend["used"].tolist() == [True, True, True, False]
+    assert blend["seen"].tolist() == [True, True, False, False]
+    np.testing.assert_allclose(blend["rms"][:3], [0.1, 0.1, 1.0], rtol=0.1)
+    assert np.all(np.abs(blend["bias"][:3]) < 0.1)
+    everything = component_errors(b, truth, None)
+    assert everything["seen"].tolist() == [True, True, True, False]

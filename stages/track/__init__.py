@@ -59,14 +59,17 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     arrays = {"frames": frames}
     gt = ground_truth(capture.path)
     if gt is not None:
-        # the face rig the truth was rendered with: the dataset's (an exported recording), or capture's
-        source = ctx.sources.get("rig")
-        rig = source.root if source is not None and source.root is not None else capture.file("rig")
-        arrays.update(score_chunk(gt, rig, take, frames, cameras, model, track))
+        arrays.update(score_chunk(gt, _truth_rig(ctx), take, frames, cameras, model, track))
     out = ctx.out_dir / take
     out.mkdir(parents=True)
     track.save(out / f"{frames[0]:06d}.npz")
     np.savez_compressed(out / f"{frames[0]:06d}.truth.npz", **arrays)
+
+
+def _truth_rig(ctx: StageContext) -> Path:
+    """The face rig the truth was rendered with: the dataset's (an exported recording), or capture's."""
+    source = ctx.sources.get("rig")
+    return source.root if source is not None and source.root is not None else ctx.inputs["capture"].file("rig")
 
 
 def _grey_frame(capture: Path, take: str, camera: str, frame: int):
@@ -84,7 +87,7 @@ def run(ctx: StageContext) -> None:
     from .artifact import write_index
     from .params import TrackParams
     from .report import write_report
-    from .scoring import join_chunks, stage_metrics
+    from .scoring import join_chunks, stage_metrics, surface_share
 
     p = TrackParams.model_validate(ctx.params)
     session = Session.load(ctx.inputs["capture"].path)
@@ -93,5 +96,6 @@ def run(ctx: StageContext) -> None:
     for take, (track, _) in takes.items():
         track.save(ctx.out_dir / "takes" / f"{take}.npz")
     write_index(ctx.out_dir, list(session.cameras), len(model.basis), {t: len(tr.pose) for t, (tr, _) in takes.items()})
-    ctx.metrics.update(stage_metrics(ctx.chunks, takes))
-    write_report(ctx, session, model, takes, p)
+    surface = surface_share(_truth_rig(ctx), model)
+    ctx.metrics.update(stage_metrics(ctx.chunks, takes, surface))
+    write_report(ctx, session, model, takes, p, surface)

@@ -18,7 +18,8 @@ class TrackParams(BaseModel):
     objective: Literal["full", "landmarks"] = Field(
         "full", description="full: E_img + landmarks + prior (Eq. 4); landmarks: without E_img")
     image_weight: float = Field(
-        1.0, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a chi-square)")
+        0.3, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a "
+        "chi-square); 0.3: docs/stages/track.md, the weight against the demo's and tiny's errors")
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
     image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
     image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")

@@ -13,7 +13,8 @@ from .params import TrackParams
 
 
 def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, tuple[TakeTrack, dict]],
-                 p: TrackParams) -> None:
+                 p: TrackParams, surface: np.ndarray | None = None) -> None:
+    """surface (K,): each component's share of motion on the face surface, for the per-component table."""
     import cv2
     import matplotlib
 
@@ -23,6 +24,8 @@ def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, 
 
     from calibration.exports import read_cameras_json
     from stages.facemodel.posing import posed_mesh
+
+    from .scoring import component_errors
 
     for take, (track, extras) in takes.items():
         rows = 4 if "rot_err_deg" in extras else 3
@@ -75,6 +78,18 @@ def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, 
         ctx.report.image("overlays.png", fig, f"{take}: the tracked mesh (a third of its edges) and its landmark "
                          "vertices projected into sample frames.")
         plt.close(fig)
+    extras = [e for _, e in takes.values()]
+    if "b_true" in extras[0] and np.isfinite(extras[0]["b_true"]).any():
+        tracked = np.concatenate([tr.tracked for tr, _ in takes.values()])
+        blend = component_errors(np.concatenate([tr.b for tr, _ in takes.values()])[tracked],
+                                 np.concatenate([e["b_true"] for e in extras])[tracked], surface)
+        ctx.report.table([{"component": k, "spread over the recording": float(blend["spread"][k]),
+                           "on the face surface": "" if surface is None else float(surface[k]),
+                           "rms error, spreads": float(blend["rms"][k]) if blend["used"][k] else "",
+                           "bias, spreads": float(blend["bias"][k]) if blend["used"][k] else "",
+                           "scored": "blend_rmse" if blend["seen"][k] else "hidden: blend_rmse_all only"
+                           if blend["used"][k] else "not moved"} for k in range(len(blend["rms"]))],
+                         title="each weight against the truth projected onto the basis (blend_rmse)")
     residual = np.concatenate([tr.residual_px for tr, _ in takes.values()])
     ctx.report.table([{"camera": cam, "landmark RMS px": float(np.sqrt(np.nanmean(residual[:, c] ** 2)))}
                       for c, cam in enumerate(session.cameras)], title="landmark residual per camera")

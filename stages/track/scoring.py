@@ -71,6 +71,31 @@ def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray
     return {"rot_err_deg": rot, "trans_err_mm": trans, "vertex_rmse_mm": vertex, "basis_floor_mm": floor, "b_true": b_true}
 
 
+def surface_share(rig_folder: Path, model: FaceModel) -> np.ndarray | None:
+    """(K,) the share of each component's motion on the face surface (the face rig's skin), or None without a
+    rig of the model's vertices: a component that moves the tongue or the teeth no camera sees."""
+    from stages.capture.face_rig import PART_SKIN
+
+    face_rig = _face_rig(rig_folder)
+    if face_rig is None or face_rig.parts is None or len(face_rig.vertices) != len(model.x0):
+        return None
+    energy = (model.basis**2).sum(axis=2)  # (K, N)
+    return energy[:, face_rig.parts == PART_SKIN].sum(axis=1) / energy.sum(axis=1)
+
+
+def component_errors(b: np.ndarray, truth: np.ndarray, surface: np.ndarray | None) -> dict[str, np.ndarray]:
+    """Per component of tracked weights b (T, K) against the truth's (T, K), in units of the truth's spread over
+    the recording: rms and bias (K,), spread (K,), used (moved by more than 1 % of the most moved one: a component
+    the recording hardly moves has no scale of its own to be measured in) and seen (used, and moving mostly the
+    face surface: one that moves what no camera sees, the tongue, is scored apart)."""
+    spread = truth.std(axis=0)
+    used = spread > 0.01 * spread.max()
+    seen = used & (surface >= 0.5) if surface is not None else used
+    normalised = (b - truth) / np.where(used, spread, 1.0)
+    return {"rms": np.sqrt((normalised**2).mean(axis=0)), "bias": normalised.mean(axis=0), "spread": spread,
+            "used": used, "seen": seen}
+
+
 def join_chunks(chunks: list[ChunkResult]) -> dict[str, tuple[TakeTrack, dict[str, np.ndarray]]]:
     """Each take's chunks joined in frame order: its track and its ground-truth arrays."""
     out = {}
@@ -85,7 +110,9 @@ def join_chunks(chunks: list[ChunkResult]) -> dict[str, tuple[TakeTrack, dict[st
     return out
 
 
-def stage_metrics(chunks: list[ChunkResult], takes: dict[str, tuple[TakeTrack, dict]]) -> dict[str, float]:
+def stage_metrics(chunks: list[ChunkResult], takes: dict[str, tuple[TakeTrack, dict]],
+                  surface: np.ndarray | None = None) -> dict[str, float]:
+    """The stage's figures; surface (K,): each component's share of motion on the face surface (surface_share)."""
     tracks = [t for t, _ in takes.values()]
     tracked = np.concatenate([t.tracked for t in tracks])
     frames = sum(c.metrics["frames"] for c in chunks)
@@ -101,14 +128,11 @@ def stage_metrics(chunks: list[ChunkResult], takes: dict[str, tuple[TakeTrack, d
         metrics.update({"rot_err_deg": float(np.nanmean(joined["rot_err_deg"])),
                         "trans_err_mm": float(np.nanmean(joined["trans_err_mm"]))})
         if np.isfinite(joined["vertex_rmse_mm"]).any():
-            b = np.concatenate([t.b for t in tracks])
-            truth = joined["b_true"]
-            spread = truth[tracked].std(axis=0)
-            # a component the recording hardly moves has no scale of its own to be measured in
-            used = spread > 0.01 * spread.max()
+            blend = component_errors(np.concatenate([t.b for t in tracks])[tracked], joined["b_true"][tracked], surface)
+            used, seen = blend["used"], blend["seen"]
             metrics.update({"vertex_rmse_mm": float(np.sqrt(np.nanmean(joined["vertex_rmse_mm"] ** 2))),
                             "basis_floor_mm": float(np.sqrt(np.nanmean(joined["basis_floor_mm"] ** 2))),
-                            "blend_rmse": float(np.sqrt(np.mean(((b[tracked][:, used] - truth[tracked][:, used])
-                                                                 / spread[used]) ** 2))),
-                            "blend_components": int(used.sum())})
+                            "blend_rmse": float(np.sqrt(np.mean(blend["rms"][seen] ** 2))),
+                            "blend_rmse_all": float(np.sqrt(np.mean(blend["rms"][used] ** 2))),
+                            "blend_components": int(seen.sum()), "blend_components_hidden": int((used & ~seen).sum())})
     return metrics
