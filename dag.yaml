@@ -5,7 +5,7 @@
 sources:
   label_table: datasets/visemes.yaml
 benchmarks: [stages.capture.bench, stages.annotations.bench, stages.calibrate.bench, stages.landmarks.bench, stages.track.bench,
-             stages.texture.bench, stages.animation.bench]
+             stages.texture.bench, stages.vae.bench, stages.animation.bench]
 commands: [stages.capture.cli, stages.annotations.cli, stages.calibrate.cli, stages.landmarks.cli, stages.synthesis.cli]
 stages:
   capture:
@@ -152,7 +152,14 @@ stages:
       The neural face model (Fig. 3): a convolutional texture encoder and a fully connected bottleneck joining it with
       the 15 PCA weights into one latent per frame, texture and geometry decoders, a texture discriminator; L1 +
       adversarial + MSE + KL; held out by whole blocks of frames; checkpoints, resume, deterministic from its seed.
-    inputs: [roi]
+    inputs: [roi, texture, track, calibrate, facemodel, capture]
+    select:  # roi's training set; the rest only for the report's decoded textures pasted back and rendered
+      roi: [dataset.npz, roi.json]
+      texture: [texture.json, "textures/**", "labels/**"]
+      track: [track.json, "takes/**"]
+      calibrate: [cameras.json]
+      facemodel: [model.npz]
+      capture: ["frames/**"]
     params_model: stages.vae.params:VAEParams
     checks:
       - {check: "diverged == 0", severity: error}

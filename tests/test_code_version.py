@@ -102,15 +102,15 @@ def test_editing_a_module_two_imports_deep_changes_the_stage(project_copy):
     root, stages = project_copy
     before = _versions(stages)
     # calibration.intrinsics is imported by calibration.solve and calibration.rig, which calibrate imports,
-    # and track imports calibration.rig (world_alignment); the posing module track, texture, animation (its mouth
-    # figure) and preview (synthesis) import
+    # and track imports calibration.rig (world_alignment); the posing module track, texture, vae (its rendered faces),
+    # animation (its mouth figure) and preview (synthesis) import
     with open(root / "calibration" / "intrinsics.py", "a") as f:
         f.write("\n# edited\n")
     after = _versions(stages)
     assert {n for n in stages if before[n] != after[n]} == {"calibrate", "track"}
     with open(root / "stages" / "facemodel" / "posing.py", "a") as f:
         f.write("\n# edited\n")
-    assert {n for n in stages if after[n] != _versions(stages)[n]} == {"track", "texture", "animation", "preview"}
+    assert {n for n in stages if after[n] != _versions(stages)[n]} == {"track", "texture", "vae", "animation", "preview"}
 
 
 def test_editing_a_module_no_stage_imports_changes_nothing(project_copy):

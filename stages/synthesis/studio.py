@@ -93,12 +93,9 @@ class Studio:
     @cached_property
     def face_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The face's centre, up and forward directions in the model frame, from its landmarks."""
-        lm = self.face.x0[self.face.landmarks]
-        up = lm[27] - lm[8]  # chin to the bridge of the nose
-        up /= np.linalg.norm(up)
-        forward = lm[30] - lm[[36, 45, 48, 54]].mean(axis=0)  # the nose tip stands out of the face
-        forward -= up * (forward @ up)
-        return lm.mean(axis=0), up, forward / np.linalg.norm(forward)
+        from stages.compositing import face_axes
+
+        return face_axes(self.face.x0, self.face.landmarks)
 
     @cached_property
     def base_texture(self) -> np.ndarray:

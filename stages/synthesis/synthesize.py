@@ -1,6 +1,8 @@
 """Latents to pictures: the vae's decode (ROI texture + PCA weights), the ROI pasted into the actor's texture,
 the mesh posed by `posed_mesh`, rendered unlit (the texture carries the captured shading) through a calibrated
 camera with the synthetic studio's OpenGL renderer. Arrays in, arrays out; `Synthesizer` holds the GL context.
+The paste, the frontal camera and the unlit renderer live in stages/compositing.py (the vae's report shares them)
+and are still importable from here.
 """
 
 from __future__ import annotations
@@ -12,46 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calibration.camera import Camera
-from calibration.poses import R_from_axis_angle, T_from_pose6
+from calibration.poses import T_from_pose6
+from stages.compositing import FEATHER, feather_mask, frontal_camera, paste, unlit_mesh, unlit_renderer  # noqa: F401
 from stages.facemodel.posing import posed_mesh
-from stages.roi.crop import roi_pixels
-
-FEATHER = 0.12  # of the ROI's smaller side: the width of the blend between the decoded ROI and the actor's texture
-
-
-def feather_mask(height: int, width: int, feather: float = FEATHER) -> np.ndarray:
-    """(height, width) float32: 1 inside, falling smoothly to 0 at the border over `feather` of the smaller side."""
-    ramp = max(feather * min(height, width), 1.0)
-    rows = np.minimum(np.arange(height) + 0.5, height - np.arange(height) - 0.5) / ramp
-    cols = np.minimum(np.arange(width) + 0.5, width - np.arange(width) - 0.5) / ramp
-    m = np.clip(np.minimum(rows[:, None], cols[None, :]), 0, 1)
-    return (m * m * (3 - 2 * m)).astype(np.float32)
-
-
-def paste(base: np.ndarray, roi_texture: np.ndarray, roi: tuple[float, float, float, float],
-          feather: float = FEATHER) -> np.ndarray:
-    """The actor's texture (S, S, 3) with the ROI texture (s, s, 3) resized into facemodel's ROI, feathered."""
-    import cv2
-
-    row0, row1, col0, col1 = roi_pixels(roi, base.shape[0])
-    patch = cv2.resize(np.ascontiguousarray(roi_texture, np.float32), (col1 - col0, row1 - row0),
-                       interpolation=cv2.INTER_LINEAR)
-    mask = feather_mask(row1 - row0, col1 - col0, feather)[..., None]
-    out = base.astype(np.float32, copy=True)
-    out[row0:row1, col0:col1] = mask * patch + (1 - mask) * out[row0:row1, col0:col1]
-    return out
 
 
 def actor_texture(textures: list[np.ndarray]) -> np.ndarray:
     """The actor's static texture: the per-texel median of some of the recording's dynamic textures."""
     return np.median(np.stack(textures), axis=0).astype(np.float32)
-
-
-def frontal_camera(cameras: list[Camera], pose6: np.ndarray, up_model: np.ndarray, forward_model: np.ndarray) -> Camera:
-    """The camera that looks most squarely at the face (its optical axis against the face's forward direction)."""
-    forward = R_from_axis_angle(np.asarray(pose6[3:6], float)) @ forward_model
-    axes = np.array([c.R[2] for c in cameras])  # each camera's optical axis in the world
-    return cameras[int(np.argmin(axes @ forward))]
 
 
 def orbit(camera: Camera, pose6: np.ndarray, centre_model: np.ndarray, up_model: np.ndarray, angle: float) -> Camera:
@@ -105,13 +75,9 @@ class Synthesizer:
         self.mesh = None
 
     def _gl(self) -> None:
-        from stages.capture.render import Material, Renderer
-
         if self.renderer is None:  # a GL context only where frames are rendered
-            self.renderer = Renderer(supersample=1, light_weights=(0.0, 0.0))
-            size = self.base.shape[0]
-            self.mesh = self.renderer.mesh(self.faces, self.uvs, np.zeros((size, size, 3), np.uint8),
-                                           Material(ambient=1.0, specular=0.0), len(self.x0), anisotropy=4.0)
+            self.renderer = unlit_renderer()
+            self.mesh = unlit_mesh(self.renderer, self.faces, self.uvs, self.base.shape[0], len(self.x0))
             # the mesh's vertex buffer is (position, normal) per vertex; unlit, the normals never matter, so
             # positions are written straight in and Mesh.update's normals (a third of a frame's time) are skipped
             self.vertex_data = np.zeros((len(self.x0), 6), np.float32)

@@ -26,3 +26,5 @@ class VAEParams(BaseModel):
     threads: int = Field(2, ge=1, description="torch threads")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: CUDA where there is one")
     samples: int = Field(6, ge=1, description="held-out frames in the report's reconstruction grid")
+    rendered: int = Field(3, ge=0, le=8, description="held-out frames the report pastes back into their textures and "
+                          "renders on the tracked mesh beside the recorded frame (0: none)")

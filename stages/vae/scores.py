@@ -1,4 +1,4 @@
-"""The vae's figures on held-out frames: PSNR, SSIM, the PCA weights' error, and sharpness."""
+"""The vae's figures on held-out frames: PSNR (of whole images, or over a mask), SSIM, sharpness."""
 
 from __future__ import annotations
 
@@ -38,3 +38,12 @@ def gradient_energy(images: np.ndarray) -> float:
 def sharpness_ratio(reconstructions: np.ndarray, targets: np.ndarray) -> float:
     """Gradient energy of reconstructions over that of their targets: 1 as sharp, below 1 blurred."""
     return gradient_energy(reconstructions) / max(gradient_energy(targets), 1e-20)
+
+
+def masked_psnr_db(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
+    """PSNR in dB (peak 1) of two (H, W, 3) images in [0, 1] over the pixels where mask (H, W) is True; NaN for an
+    empty mask."""
+    if not mask.any():
+        return float("nan")
+    mse = float(((a[mask] - b[mask]) ** 2).mean())
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
