@@ -134,30 +134,44 @@ def _take_file(fmt: str, folder: Path, take: str, segments: list[tuple[float, fl
     return written.rename(folder / f"{take}{written.suffix}")
 
 
-def _run_annotations_stage(tmp_path: Path, files: list[Path], takes: dict[str, int], fps: float = 25.0,
-                           **params: object) -> dict:
-    """The annotations stage's own run(ctx), on a capture folder holding session.json and these files, without the
-    engine or the capture stage; returns sequences.json, or raises the stage's UserError."""
+def _annotations_ctx(tmp_path: Path, files: list[Path | tuple[str, Path]], takes: dict[str, int], fps: float = 25.0,
+                     from_recording: bool = False, **params: object):
+    """The annotations stage's context, on a capture folder holding session.json and these files, without the engine
+    or the capture stage. A file goes to annotations/<its name>, or to annotations/<rel> for a (rel, path) pair; with
+    from_recording the files lie in a recording's annotations/, selected as dag.yaml's source `recording` selects."""
     import logging
 
     from pipeline.context import InputArtifact, Progress, StageContext
-    from pipeline.sources import SourceSet
-    from stages.annotations import run
+    from pipeline.sources import SourceSet, select_sources
     from stages.annotations.params import AnnotationsParams
     from stages.capture.session import Session
 
-    capture, out = tmp_path / "capture", tmp_path / "out"
+    capture, out, recording = tmp_path / "capture", tmp_path / "out", tmp_path / "recording"
     (capture / "annotations").mkdir(parents=True)
     out.mkdir()
     Session("actor", fps, "m", 1.0, ("cam0",), (64, 48), "chessboard:9x6:25mm", takes, {}).save(capture)
-    for path in files:
-        shutil.copy(path, capture / "annotations" / path.name)
-    ctx = StageContext(stage="annotations", params=AnnotationsParams(**params).model_dump(mode="json"),
-                       inputs={"capture": InputArtifact("capture", "k", "d", capture)},
-                       sources={"label_table": SourceSet("label_table", REPO / "datasets", {})},
-                       out_dir=out, log=logging.getLogger("test.annotations"), progress=Progress())
+    folder = (recording if from_recording else capture) / "annotations"
+    for item in files:
+        rel, path = item if isinstance(item, tuple) else (item.name, item)
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, folder / rel)
+    sources = {"label_table": SourceSet("label_table", REPO / "datasets", {})}
+    if from_recording:
+        sources["recording"] = select_sources("recording", recording, ["annotations/**"], [], None)
+    return StageContext(stage="annotations", params=AnnotationsParams(**params).model_dump(mode="json"),
+                        inputs={"capture": InputArtifact("capture", "k", "d", capture)}, sources=sources,
+                        out_dir=out, log=logging.getLogger("test.annotations"), progress=Progress())
+
+
+def _run_annotations_stage(tmp_path: Path, files: list[Path | tuple[str, Path]], takes: dict[str, int],
+                           fps: float = 25.0, **params: object) -> dict:
+    """The annotations stage's own run(ctx) (see _annotations_ctx); returns sequences.json, or raises the stage's
+    UserError."""
+    from stages.annotations import run
+
+    ctx = _annotations_ctx(tmp_path, files, takes, fps, **params)
     run(ctx)
-    return json.loads((out / "sequences.json").read_text())
+    return json.loads((ctx.out_dir / "sequences.json").read_text())
 
 
 @pytest.mark.parametrize("fmt", [*NO_DURATION, "textgrid"])
@@ -364,3 +378,283 @@ def test_annotation_problems_in_a_run_name_the_file(tiny, tmp_path):
     assert "2 annotation problems" in proc.stderr  # both at once, the file for no take among them
     assert "nosuchtake.csv: no take 'nosuchtake'" in proc.stderr
     assert "speech01.TextGrid: tier 'phonemes' at" in proc.stderr and "unknown label 'Qx'" in proc.stderr
+
+
+# Hardening (issue 12): which files are read, bounds on large or hostile files, text encodings.
+
+def _report_lines(ctx) -> list[str]:
+    """The lines of the report's "files not read" block, without their bullets."""
+    block = next((b for b in ctx.report.blocks if b.get("title", "").startswith("files not read")), None)
+    return [] if block is None else [ln.removeprefix("- ") for ln in block["text"].split("\n")]
+
+
+def _labels(sequences: dict, take: str) -> list[list[int]]:
+    return [q["segments"] for q in sequences["takes"][take]["sequences"]]
+
+
+@pytest.mark.parametrize("from_recording", [True, False], ids=["recording", "capture"])
+def test_only_the_documented_layout_is_read(tmp_path, caplog, from_recording):
+    """An older copy in annotations/archive/ (which sorts before annotations/speech01.eaf) and a file of no annotation
+    format are listed as not read, in the log and the report; the take's labels come from annotations/speech01.eaf."""
+    from stages.annotations import run
+    from stages.labels import load_label_table
+
+    current = _take_file("eaf", tmp_path / "current", "speech01", [(0.0, 0.2, "m"), (0.2, 0.4, "a")])
+    archived = _take_file("eaf", tmp_path / "old", "speech01", [(0.0, 0.4, "E")])
+    notes = tmp_path / "notes.md"
+    notes.write_text("speech01: checked by QA\n")
+    ctx = _annotations_ctx(tmp_path / "run", [current, ("archive/speech01.eaf", archived), ("speech01.md", notes)],
+                           {"speech01": 50}, from_recording=from_recording)
+    run(ctx)
+    sequences = json.loads((ctx.out_dir / "sequences.json").read_text())
+    table = load_label_table(REPO / "datasets" / "visemes.yaml")
+    m, a = (table.label_id(table.map_label(x)) for x in ("m", "a"))
+    assert _labels(sequences, "speech01") == [[[0, 5, m], [5, 10, a]]]
+    assert sequences["takes"]["speech01"]["file"] == "speech01.eaf"
+    archive_line = "not read: annotations/archive/speech01.eaf (only annotations/<take>.<ext> is read)"
+    notes_line = ("not read: annotations/speech01.md (not an annotation format; only annotations/<take>.<ext> is read, "
+                  "<ext> one of .csv, .eaf, .textgrid, .tsv, .txt)")
+    assert _report_lines(ctx) == [archive_line, notes_line]
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert archive_line in warnings and notes_line in warnings, warnings
+
+
+def test_a_take_with_files_in_several_formats_says_which_is_read(tmp_path, caplog):
+    """speech01 in .eaf, .TextGrid and .csv, each with other labels: the prefer param picks one, the report lists the
+    other two as not read and why; two files that prefer does not rank apart are an error, never a silent pick."""
+    import logging
+
+    from pipeline.errors import UserError
+    from stages.annotations import run
+    from stages.labels import load_label_table
+
+    caplog.set_level(logging.INFO)
+    files = [_take_file("eaf", tmp_path / "f", "speech01", [(0.0, 0.2, "m")]),
+             _take_file("textgrid", tmp_path / "f", "speech01", [(0.0, 0.2, "a")]),
+             _take_file("csv", tmp_path / "f", "speech01", [(0.0, 0.2, "E")])]
+    table = load_label_table(REPO / "datasets" / "visemes.yaml")
+    m, a = (table.label_id(table.map_label(x)) for x in ("m", "a"))
+    why = "is read for take speech01: the annotations param prefer ranks"
+
+    ctx = _annotations_ctx(tmp_path / "default", files, {"speech01": 50})
+    run(ctx)
+    assert _labels(json.loads((ctx.out_dir / "sequences.json").read_text()), "speech01") == [[[0, 5, m]]]
+    assert _report_lines(ctx) == [f"not read: annotations/speech01.TextGrid (annotations/speech01.eaf {why} eaf before textgrid)",
+                                  f"not read: annotations/speech01.csv (annotations/speech01.eaf {why} eaf before csv)"]
+    assert any(r.getMessage() == "speech01: 1 sequences from annotations/speech01.eaf" for r in caplog.records)
+
+    ctx = _annotations_ctx(tmp_path / "textgrid", files, {"speech01": 50}, prefer=["textgrid", "eaf", "csv"])
+    run(ctx)
+    sequences = json.loads((ctx.out_dir / "sequences.json").read_text())
+    assert _labels(sequences, "speech01") == [[[0, 5, a]]] and sequences["takes"]["speech01"]["file"] == "speech01.TextGrid"
+    assert _report_lines(ctx) == [f"not read: annotations/speech01.eaf (annotations/speech01.TextGrid {why} textgrid before eaf)",
+                                  f"not read: annotations/speech01.csv (annotations/speech01.TextGrid {why} textgrid before csv)"]
+
+    with pytest.raises(UserError) as refused:  # prefer lists neither .TextGrid nor .csv: they tie
+        _run_annotations_stage(tmp_path / "tie", files[1:], {"speech01": 50}, prefer=["eaf"])
+    assert ("take 'speech01' has 2 files that the annotations param prefer does not rank apart "
+            "(annotations/speech01.TextGrid, annotations/speech01.csv)") in str(refused.value)
+
+
+def _unaligned_eaf(path: Path, unaligned: int) -> list[float]:
+    """An .eaf whose time order has `unaligned` slots without a value: one before the first aligned slot, one after
+    the last, and runs of 0 to 3 between aligned slots 100 ms apart; one tier 'phonemes' of an annotation from each
+    slot to the next. Returns every slot's expected time in seconds, as ELAN places them: evenly between the aligned
+    neighbours, at the aligned slot's own time before the first and after the last."""
+    slots, expected, g = ['<TIME_SLOT TIME_SLOT_ID="ts0"/>'], [0.0], 0
+    left = unaligned - 2
+    while True:
+        slots.append(f'<TIME_SLOT TIME_SLOT_ID="ts{len(slots)}" TIME_VALUE="{100 * g}"/>')
+        expected.append(100 * g / 1000)
+        if left == 0:
+            break
+        run = min(g % 4, left)
+        for k in range(1, run + 1):
+            slots.append(f'<TIME_SLOT TIME_SLOT_ID="ts{len(slots)}"/>')
+            expected.append((100 * g + 100 * k / (run + 1)) / 1000)
+        left -= run
+        g += 1
+    slots.append(f'<TIME_SLOT TIME_SLOT_ID="ts{len(slots)}"/>')
+    expected.append(expected[-1])
+    annotations = "".join(f'<ANNOTATION><ALIGNABLE_ANNOTATION ANNOTATION_ID="a{i}" TIME_SLOT_REF1="ts{i}" '
+                          f'TIME_SLOT_REF2="ts{i + 1}"><ANNOTATION_VALUE>m</ANNOTATION_VALUE></ALIGNABLE_ANNOTATION></ANNOTATION>'
+                          for i in range(len(slots) - 1))
+    tier = f'<TIER LINGUISTIC_TYPE_REF="lt" TIER_ID="phonemes">{annotations}</TIER>'
+    path.write_text(_EAF.format(slots="".join(slots), tiers=tier))
+    return expected
+
+
+_EAF = ('<?xml version="1.0" encoding="UTF-8"?>\n<ANNOTATION_DOCUMENT AUTHOR="" DATE="2026-01-01T00:00:00+00:00" FORMAT="3.0" '
+        'VERSION="3.0" xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" '
+        'xsi:noNamespaceSchemaLocation="http://www.mpi.nl/tools/elan/EAFv3.0.xsd"><HEADER MEDIA_FILE="" '
+        'TIME_UNITS="milliseconds"/><TIME_ORDER>{slots}</TIME_ORDER>{tiers}'
+        '<LINGUISTIC_TYPE GRAPHIC_REFERENCES="false" LINGUISTIC_TYPE_ID="lt" TIME_ALIGNABLE="true"/>'
+        '<LINGUISTIC_TYPE CONSTRAINTS="Symbolic_Subdivision" GRAPHIC_REFERENCES="false" LINGUISTIC_TYPE_ID="sub" '
+        'TIME_ALIGNABLE="false"/><CONSTRAINT DESCRIPTION="Symbolic subdivision of a parent annotation." '
+        'STEREOTYPE="Symbolic_Subdivision"/></ANNOTATION_DOCUMENT>\n')
+
+
+def test_twenty_thousand_unaligned_time_slots_read_at_elans_times(tmp_path):
+    """The issue's file (it took 38 s): 20,000 unaligned slots among ~13,000 aligned ones, every slot at the time
+    ELAN gives it (checked through each annotation's start and end)."""
+    import numpy as np
+
+    from stages.annotation_files import read_annotations
+
+    path = tmp_path / "speech01.eaf"
+    expected = _unaligned_eaf(path, 20_000)
+    assert len(expected) > 33_000
+    segments = read_annotations(path).tier("phonemes").segments
+    assert len(segments) == len(expected) - 1
+    np.testing.assert_allclose([s.start for s in segments], expected[:-1], rtol=0, atol=1e-12)
+    np.testing.assert_allclose([s.end for s in segments], expected[1:], rtol=0, atol=1e-12)
+
+
+def _lines_run(fn, *args):
+    """fn(*args) and the number of Python lines it ran in stages/annotation_files.py (list comprehensions included):
+    the reader's own work, counted instead of timed."""
+    import sys
+
+    from stages import annotation_files
+
+    count, before = 0, sys.gettrace()
+
+    def local(frame, event, arg):
+        nonlocal count
+        count += event == "line"
+        return local
+
+    def calls(frame, event, arg):
+        return local if frame.f_code.co_filename == annotation_files.__file__ else None
+
+    sys.settrace(calls)
+    try:
+        result = fn(*args)
+    finally:
+        sys.settrace(before)
+    return result, count
+
+
+def test_unaligned_time_slots_are_interpolated_in_one_pass():
+    """400 slots, every other one unaligned: the interpolation runs a few lines per slot (it ran through all the
+    aligned slots for each unaligned one, about 400 lines per slot here, so 38 s on the issue's file)."""
+    from stages.annotation_files import _interpolated_slots
+
+    slots = {f"ts{i}": (10 * i if i % 2 == 0 else None) for i in range(400)}
+    times, lines = _lines_run(_interpolated_slots, slots)
+    assert times == pytest.approx({f"ts{i}": (10 * i if i < 399 else 3980) / 1000 for i in range(400)}, abs=1e-12)
+    assert lines < 5 * len(slots), lines
+
+
+def test_symbolic_subdivisions_are_placed_in_one_pass(tmp_path):
+    """300 symbolic subdivisions of one 3 s annotation, chained by PREVIOUS_ANNOTATION in the reverse of their
+    document order: each gets its 10 ms share in chain order, in a few lines per annotation (the reader scanned
+    every reference annotation, and ordered the chain again, for each of them)."""
+    from stages.annotation_files import read_annotations
+
+    n = 300
+    refs = "".join(f'<ANNOTATION><REF_ANNOTATION ANNOTATION_ID="r{i}" ANNOTATION_REF="a1"'
+                   + (f' PREVIOUS_ANNOTATION="r{i + 1}"' if i < n - 1 else "")
+                   + f"><ANNOTATION_VALUE>p{i}</ANNOTATION_VALUE></REF_ANNOTATION></ANNOTATION>" for i in range(n))
+    tiers = ('<TIER LINGUISTIC_TYPE_REF="lt" TIER_ID="words"><ANNOTATION><ALIGNABLE_ANNOTATION ANNOTATION_ID="a1" '
+             'TIME_SLOT_REF1="ts1" TIME_SLOT_REF2="ts2"><ANNOTATION_VALUE>w</ANNOTATION_VALUE></ALIGNABLE_ANNOTATION>'
+             f'</ANNOTATION></TIER><TIER LINGUISTIC_TYPE_REF="sub" PARENT_REF="words" TIER_ID="parts">{refs}</TIER>')
+    path = tmp_path / "speech01.eaf"
+    path.write_text(_EAF.format(slots='<TIME_SLOT TIME_SLOT_ID="ts1" TIME_VALUE="0"/>'
+                                      '<TIME_SLOT TIME_SLOT_ID="ts2" TIME_VALUE="3000"/>', tiers=tiers))
+    af, lines = _lines_run(read_annotations, path)
+    parts = af.tier("parts").segments
+    assert [s.label for s in parts] == [f"p{i}" for i in reversed(range(n))]  # r299 first: it has no previous one
+    assert [(round(s.start, 9), round(s.end, 9)) for s in parts] == [(k / 100, (k + 1) / 100) for k in range(n)]
+    assert lines < 40 * n, lines
+
+
+def test_a_file_over_max_file_mb_is_refused_unread(tmp_path, monkeypatch):
+    """The size is checked before the file is read (the parser here would fail the run another way): the run lists
+    the file, its size and the param; the default, 20 MB, holds the largest real annotation files many times over."""
+    from pipeline.errors import UserError
+    from stages import annotation_files
+    from stages.annotations.params import AnnotationsParams
+
+    assert AnnotationsParams().max_file_mb == 20.0
+    assert AnnotationsParams.model_fields["max_file_mb"].annotation is float
+    path = _take_file("textgrid", tmp_path / "f", "speech01", [(0.0, 0.2, "m"), (0.2, 0.4, "a")])
+    size = path.stat().st_size
+    assert _run_annotations_stage(tmp_path / "fits", [path], {"speech01": 50}, max_file_mb=size / 1e6)["takes"]
+
+    def unread(p: Path) -> None:
+        raise AssertionError(f"{p} was read")
+
+    monkeypatch.setattr(annotation_files, "read_textgrid", unread)
+    with pytest.raises(UserError) as refused:
+        _run_annotations_stage(tmp_path / "over", [path], {"speech01": 50}, max_file_mb=0.0001)
+    said = str(refused.value)
+    assert said.startswith("1 annotation problems:"), said
+    assert (f"annotations/speech01.TextGrid: {size / 1e6:.3g} MB ({size} bytes), more than the 0.0001 MB an annotation "
+            "file may have (the annotations param max_file_mb)") in said, said
+
+
+def _encoded(fmt: str, folder: Path, label: str, encoding: str) -> Path:
+    """A file of one segment 0-0.2 s labelled `label` (tier 'phonemes'), written in that encoding."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = _write(fmt, folder, [(0.0, 0.2, label)])
+    path.write_bytes(path.read_text(encoding="utf-8").encode(encoding))
+    return path
+
+
+@pytest.mark.parametrize("fmt", ["textgrid", "csv", "audacity"])
+@pytest.mark.parametrize("encoding, label", [("latin-1", "Östen"), ("cp1252", "Östen’s"), ("utf-8", "Östen"),
+                                             ("utf-8-sig", "Östen"), ("utf-16", "Östen")])
+def test_text_files_decode_their_encoding_exactly(tmp_path, fmt, encoding, label):
+    """Latin-1 (as older Praat versions and other tools write it) and its Windows superset, UTF-8 with or without a
+    BOM, UTF-16: each gives back the very label, never a replacement character."""
+    from stages.annotation_files import read_annotations
+
+    path = _encoded(fmt, tmp_path, label, encoding)
+    af = read_annotations(path)
+    assert [s.label for s in af.tiers[0].segments] == [label]
+    assert af.encoding == {"latin-1": "cp1252", "utf-16": "utf-16-le"}.get(encoding, encoding)
+
+
+@pytest.mark.parametrize("fmt", ["textgrid", "csv", "audacity"])
+def test_text_files_with_invalid_bytes_are_refused_at_the_byte(tmp_path, fmt):
+    """A UTF-8 file with a stray byte (neither UTF-8 nor, as it also holds UTF-8, Latin-1), a Latin-1 file with a
+    byte Windows Latin-1 leaves undefined, a UTF-16 file cut in the middle of a character: each a UserError naming
+    the file and the byte offset."""
+    from pipeline.errors import UserError
+    from stages.annotation_files import read_annotations
+
+    utf8 = _encoded(fmt, tmp_path / "utf8", "Östen", "utf-8")
+    raw = utf8.read_bytes()
+    at = raw.index("Ö".encode()) + 2 + len("sten")
+    utf8.write_bytes(raw[:at] + b"\xff" + raw[at:])
+    latin = _encoded(fmt, tmp_path / "latin", "Östen", "latin-1")
+    raw = latin.read_bytes()
+    undefined = raw.index(b"\xd6")  # before the Ö: after it, Ö (0xd6) and 0x81 would be one UTF-8 character
+    latin.write_bytes(raw[:undefined] + b"\x81" + raw[undefined:])
+    utf16 = _encoded(fmt, tmp_path / "utf16", "Östen", "utf-16")
+    utf16.write_bytes(utf16.read_bytes()[:-1])
+    for path, offset, expected in [
+            (utf8, at, "not valid utf-8 at byte {}"),
+            (latin, undefined, "not valid utf-8 or cp1252 (Windows Latin-1) at byte {}"),
+            (utf16, utf16.stat().st_size - 1, "not valid utf-16-le at byte {}")]:
+        with pytest.raises(UserError) as refused:
+            read_annotations(path)
+        said = str(refused.value)
+        assert said.startswith(f"{path}: {expected.format(offset)} "), said
+        assert said.endswith("save the file as UTF-8"), said
+
+
+def test_an_undecodable_file_is_listed_with_the_other_problems(tmp_path):
+    """In a run: the undecodable file of one take and an unknown label in another, both listed."""
+    from pipeline.errors import UserError
+
+    broken = _encoded("textgrid", tmp_path / "a", "Östen", "utf-8")
+    broken.write_bytes(broken.read_bytes().replace("Ö".encode(), "Ö".encode() + b"\xff"))
+    files = [broken.rename(broken.with_name("take01.TextGrid")),
+             _take_file("csv", tmp_path / "b", "take02", [(0.0, 0.2, "m"), (0.2, 0.4, "Qx")])]
+    with pytest.raises(UserError) as refused:
+        _run_annotations_stage(tmp_path / "run", files, {"take01": 50, "take02": 50})
+    said = str(refused.value)
+    assert said.startswith("2 annotation problems:"), said
+    assert "take01.TextGrid: not valid utf-8 at byte" in said and "take02.csv: tier 'phonemes' at 0.200 s" in said, said

@@ -14,18 +14,19 @@ DEFAULT_TABLE = Path(__file__).resolve().parents[2] / "datasets" / "visemes.yaml
 
 
 def import_annotations(args: argparse.Namespace) -> int:
-    from stages.annotation_files import read_annotations
+    from stages.annotation_files import DEFAULT_MAX_FILE_MB, read_annotations
     from stages.labels import load_label_table
 
     from .importer import check_file, tiers_json
 
     table = load_label_table(Path(args.labels))
     report, total = [], 0
+    max_file_mb = args.max_file_mb if args.max_file_mb is not None else DEFAULT_MAX_FILE_MB
     for name in args.files:
         path = Path(name)
         entry: dict = {"path": str(path), "format": None, "tiers": [], "errors": []}
         try:
-            af = read_annotations(path) if path.exists() else None
+            af = read_annotations(path, max_file_mb) if path.exists() else None
             if af is None:
                 raise UserError(f"{path}: no such file")
             entry["format"] = af.format
@@ -56,6 +57,8 @@ def add_commands(sub: argparse._SubParsersAction) -> dict[str, Callable[[argpars
     p.add_argument("--fps", type=float, help="the take's frame rate: boundaries off its frame grid are reported")
     p.add_argument("--alphabet", choices=("disc", "sampa", "ipa"), default="disc", help="phoneme symbols of the label tiers")
     p.add_argument("--labels", default=str(DEFAULT_TABLE), help="the label table (default: datasets/visemes.yaml)")
+    p.add_argument("--max-file-mb", type=float, metavar="MB",
+                   help="refuse a larger file unread (default: the annotations stage's max_file_mb default, 20)")
     p.add_argument("--json", action="store_true", help="print every file's tiers, segments and errors as JSON")
     p.add_argument("files", nargs="+", metavar="FILE")
     return {"import-annotations": import_annotations}

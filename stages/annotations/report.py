@@ -1,4 +1,5 @@
-"""The annotations report: label timelines per take, sequence counts, and the diff to the previous version."""
+"""The annotations report: label timelines per take, sequence counts, the files not read, and the diff to the
+previous version."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import numpy as np
 from pipeline.context import StageContext
 
 
-def write_report(ctx: StageContext, takes: dict, labels: list[str], fps: float, diff: list[dict] | None) -> None:
+def write_report(ctx: StageContext, takes: dict, labels: list[str], fps: float, diff: list[dict] | None,
+                 not_read: list[str] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -31,6 +33,8 @@ def write_report(ctx: StageContext, takes: dict, labels: list[str], fps: float, 
     ctx.report.table([{"take": t, "file": i["file"], "frames": i["frames"], "sequences": len(i["sequences"]),
                        "frames labelled": int(np.count_nonzero(np.asarray(i["labels"]) >= 0))}
                       for t, i in takes.items()], title="takes")
+    if not_read:
+        ctx.report.text("\n".join(f"- {line}" for line in not_read), title=f"files not read ({len(not_read)})")
     if diff is None:
         ctx.report.text("No previous version of these annotations in this store.", title="changes")
     elif not diff:
