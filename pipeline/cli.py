@@ -1,4 +1,9 @@
-"""`facestudio`: the command line. `--json` output is the stable interface for scripts."""
+"""`facestudio`: the command line. `--json` output is the stable interface for scripts.
+
+Commands that only read a store (status, show, lineage, report, verify) need no write access to it and change
+nothing in it; those that write (run, qa, gc, unlock, rebuild-catalog) first check that they can, and name
+the store where they cannot.
+"""
 
 from __future__ import annotations
 
@@ -35,17 +40,22 @@ def command(name: str) -> Callable[[Callable[[argparse.Namespace], int]], Callab
     return register
 
 
-def _store(args: argparse.Namespace):
+def _store(args: argparse.Namespace, write: str | None = None):
+    """The store named by --store; with `write` (the command's name), one that this process can write."""
     from .store import ArtifactStore
 
-    return ArtifactStore(Path(args.store))
+    store = ArtifactStore(Path(args.store))
+    if write:
+        store.require_writable(write)
+    return store
 
 
-def _engine(args: argparse.Namespace, observer=None):
+def _engine(args: argparse.Namespace, observer=None, write: str | None = None):
     from .runner import Engine
     from .spec import load_dataset
 
-    return Engine(load_dataset(Path(args.dataset)), _store(args), observer)
+    dataset = load_dataset(Path(args.dataset))
+    return Engine(dataset, _store(args, write), observer)
 
 
 def _print_json(value: Any) -> None:
@@ -60,7 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     workers = args.workers or max(1, (os.cpu_count() or 1))
     observer = RichObserver(console, quiet=args.json)
-    with _engine(args, observer) as engine:
+    with _engine(args, observer, write="run") as engine:
         try:
             executor = make_executor(args.executor, workers, args.scheduler)
         except (OSError, ValueError, TimeoutError) as exc:  # distributed: ValueError for an address it cannot use
@@ -164,7 +174,7 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 @command("qa")
 def cmd_qa(args: argparse.Namespace) -> int:
-    with _engine(args) as engine:
+    with _engine(args, write="qa") as engine:
         key = engine.require_current_key(args.stage)
         engine.catalog.record_approval(args.stage, key, args.decision, args.note)
     console.print(f"{args.decision}d {args.stage} {key}: {escape(args.note)}")
@@ -175,21 +185,39 @@ def cmd_qa(args: argparse.Namespace) -> int:
 def cmd_verify(args: argparse.Namespace) -> int:
     from .maintenance import verify
 
-    checked, problems = verify(_store(args))
+    store = _store(args)
+    checked, problems = verify(store)
     for p in problems:
         console.print(f"[red]{escape(str(p))}[/]")
     console.print(f"verified {checked} files: " + (f"[red]{len(problems)} problems[/]" if problems else "[green]all intact[/]"))
+    if any(p.path == store.catalog_path for p in problems):
+        return 2  # a damaged catalog stops every other command: as they do, exit 2
     return 1 if problems else 0
+
+
+@command("rebuild-catalog")
+def cmd_rebuild_catalog(args: argparse.Namespace) -> int:
+    from .maintenance import rebuild_catalog
+
+    if not Path(args.store).is_dir():
+        raise UserError(f"no store at {Path(args.store).resolve()}")
+    report = rebuild_catalog(_store(args, write="rebuild-catalog"))
+    for line in report.lines():
+        console.print(escape(line))
+    return 0
 
 
 @command("gc")
 def cmd_gc(args: argparse.Namespace) -> int:
     from .maintenance import gc
 
-    removed = gc(_store(args), args.keep_last)
-    for path in removed:
+    result = gc(_store(args, write="gc"), args.keep_last)
+    for path in result.removed:
         console.print(f"removed {escape(str(path))}")
-    console.print(f"gc: removed {len(removed)} entries, kept what the last {args.keep_last} runs used")
+    if result.unjudged:
+        console.print(f"kept {len(result.unjudged)} artifacts made by runs the catalog has no record of "
+                      "(a catalog rebuilt without its history): remove them by hand if they are not needed")
+    console.print(f"gc: removed {len(result.removed)} entries, kept what the last {args.keep_last} runs used")
     return 0
 
 
@@ -197,6 +225,8 @@ def cmd_gc(args: argparse.Namespace) -> int:
 def cmd_unlock(args: argparse.Namespace) -> int:
     from .lock import unlock
 
+    if (Path(args.store) / "lock").exists():
+        _store(args, write="unlock")
     console.print(unlock(Path(args.store).resolve(), force=args.force))
     return 0
 
@@ -253,7 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("stage")
     p.add_argument("--note", required=True, help="what the reviewer saw")
 
-    with_store(sub.add_parser("verify", help="re-hash artifacts and report corruption"))
+    with_store(sub.add_parser("verify", help="re-hash artifacts, check the catalog, report corruption"))
+    with_store(sub.add_parser("rebuild-catalog",
+                              help="set a damaged catalog aside and rebuild it from the artifacts' manifests "
+                                   "and history.jsonl"))
     p = with_store(sub.add_parser("gc", help="remove versions no recent run used"))
     p.add_argument("--keep-last", type=int, required=True, metavar="N")
     p = with_store(sub.add_parser("unlock", help="clear a dead owner's lock"))

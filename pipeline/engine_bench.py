@@ -1,7 +1,12 @@
-"""The engine's benchmarks on a 10-stage toy DAG with one 1,000-chunk fan-out stage."""
+"""The engine's benchmarks on a 10-stage toy DAG with one 1,000-chunk fan-out stage.
+
+Knob (environment): FACESTUDIO_BENCH_CHUNKS, the fan-out stage's chunk count (default 1000, at least 8: the
+touched source is number 7; the smoke test in tests/test_bench.py runs 100).
+"""
 
 from __future__ import annotations
 
+import os
 import statistics
 import subprocess
 import sys
@@ -20,6 +25,14 @@ from .store import ArtifactStore
 
 CHUNKS = 1000
 CHAIN = 8
+
+
+def bench_chunks() -> int:
+    """The fan-out stage's chunk count: FACESTUDIO_BENCH_CHUNKS, default CHUNKS."""
+    chunks = int(os.environ.get("FACESTUDIO_BENCH_CHUNKS", CHUNKS))
+    if chunks < 8:
+        raise ValueError(f"FACESTUDIO_BENCH_CHUNKS={chunks}: at least 8 (the touched source is number 7)")
+    return chunks
 
 
 def write_toy_project(root: Path, chunks: int = CHUNKS) -> Path:
@@ -63,23 +76,24 @@ def _chunk_seconds(store: Path) -> float:
 @benchmark("engine")
 def engine_benchmarks() -> list[Result]:
     results: list[Result] = []
+    chunks = bench_chunks()
     with tempfile.TemporaryDirectory(prefix="fs-bench-") as tmp:
         root = Path(tmp)
-        spec = write_toy_project(root / "project")
+        spec = write_toy_project(root / "project", chunks)
         for workers in (1, 2):
             store = root / f"store-{workers}"
             first = _run(spec, store, workers)
             fan = first["states"]["fan"]
-            assert fan.chunks_computed == CHUNKS
+            assert fan.chunks_computed == chunks
             compute = _chunk_seconds(store)
-            overhead = (fan.seconds - compute / workers) / CHUNKS * 1000
+            overhead = (fan.seconds - compute / workers) / chunks * 1000
             results.append({"name": f"engine.chunk_overhead_ms.workers{workers}", "value": overhead, "unit": "ms/chunk",
                             "target": "< 5", "details": {"stage_seconds": fan.seconds, "chunk_compute_seconds": compute,
-                                                         "chunks": CHUNKS}})
+                                                         "chunks": chunks}})
         store = root / "store-2"
         noops = [_run(spec, store, 2)["wall"] for _ in range(5)]
         results.append({"name": "engine.noop_rerun_s", "value": statistics.median(noops), "unit": "s", "target": "< 1",
-                        "details": {"stages": 2 + CHAIN, "chunks": CHUNKS, "runs": noops, "in_process": True}})
+                        "details": {"stages": 2 + CHAIN, "chunks": chunks, "runs": noops, "in_process": True}})
         cli = []
         for _ in range(3):
             t0 = time.perf_counter()

@@ -1,6 +1,9 @@
 """`facestudio report`: a static QA site (index with the DAG, a page per stage, run history).
 
 The site needs no server and loads nothing from the network: styles are inline, images are copied in.
+A stage's state is the latest run's where that run says more than the plan (failed, blocked, awaiting
+approval), with its reason: a stage that stopped the run on bad input names the error, its dependents
+name it, and the stages the run never reached say where it stopped. The site only reads the store.
 """
 
 from __future__ import annotations
@@ -14,8 +17,9 @@ from typing import Any
 
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 
+from .catalog import BAD_INPUT
 from .runner import Engine, StageState
-from .states import PRODUCED, RunState
+from .states import DONE, PRODUCED, RunState, RunStatus
 from .store import LOG, REPORT_DIR
 
 TEMPLATES = Path(__file__).parent / "templates"
@@ -36,8 +40,9 @@ def _fmt(v: Any) -> str:
     return json.dumps(v) if not isinstance(v, str) else v
 
 
-def dag_svg(engine: Engine, states: dict[str, RunState]) -> str:
-    """The stage graph in layers by depth, each box linking to its page and coloured by state."""
+def dag_svg(engine: Engine, states: dict[str, RunState], reasons: dict[str, str] | None = None) -> str:
+    """The stage graph in layers by depth, each box linking to its page, coloured by state, its tooltip the reason."""
+    reasons = reasons or {}
     dag = engine.dag
     depth: dict[str, int] = {}
     for name in dag.order:
@@ -62,7 +67,9 @@ def dag_svg(engine: Engine, states: dict[str, RunState]) -> str:
         x, y = pos[name]
         state = states.get(name, RunState.MISSING)
         label = html.escape(LABELS.get(state, state))
-        parts.append(f'<a href="stages/{name}.html"><g class="node s-{state}"><title>{html.escape(name)}: {label}</title>'
+        why = html.escape(reasons.get(name, ""))
+        parts.append(f'<a href="stages/{name}.html"><g class="node s-{state}"><title>{html.escape(name)}: {label}'
+                     f'{": " + why if why else ""}</title>'
                      f'<rect x="{x}" y="{y}" width="{w}" height="{h}" rx="6" fill="{STATE_COLOURS[state]}"/>'
                      f'<text x="{x + w / 2}" y="{y + 17}" text-anchor="middle" fill="#fff" font-weight="600">'
                      f'{html.escape(name)}</text>'
@@ -116,6 +123,8 @@ def build_site(engine: Engine, out: Path) -> Path:
     runs = engine.catalog.runs(limit=HISTORY_RUNS)
     last = runs[0] if runs else None
     last_states = {r["stage"]: r for r in engine.catalog.run_stages(last["id"])} if last else {}
+    stopped_at = next((r for r in last_states.values() if r["state"] == RunState.FAILED
+                       and (r["message"] or "").startswith(BAD_INPUT)), None) if last else None
     common = {"dataset": engine.dataset.name, "state_colours": STATE_COLOURS}
 
     stages = []
@@ -136,10 +145,14 @@ def build_site(engine: Engine, out: Path) -> Path:
             checks = _checks(manifest["checks"])
         log_path = (art_dir / LOG) if art_dir else (engine.store.failed_dir(name, key) / LOG if key else None)
         log = log_path.read_text(errors="replace") if log_path and log_path.exists() else "(no log)"
+        message = (in_last["message"] if in_last else "") or planned.message
+        if stopped_at is not None and in_last is None and state not in DONE and last["status"] == RunStatus.ERROR:
+            note = f"not run: the latest run stopped at {stopped_at['stage']} ({stopped_at['message']})"
+            message = f"{message}; {note}" if message else note
         stages.append({
             "name": name, "description": stage.spec.description, "state": state, "state_label": LABELS.get(state, state),
             "key": key, "manifest": manifest, "created": _when(manifest["created"]) if manifest else "",
-            "message": (in_last["message"] if in_last else "") or planned.message,
+            "message": message,
             "checks": checks, "approval": _approval(engine, name, key),
             "seconds": manifest["timings"]["seconds"] if manifest else None,
             "metrics": sorted((k, _fmt(v)) for k, v in (manifest or {}).get("metrics", {}).items()),
@@ -151,7 +164,8 @@ def build_site(engine: Engine, out: Path) -> Path:
     run_info = {**dict(last), "started_text": _when(last["started"])} if last else None
     (out / "index.html").write_text(env.get_template("index.html").render(
         title="pipeline", root="", stages=stages, run=run_info, written=_when(time.time()),
-        dag_svg=dag_svg(engine, {s["name"]: s["state"] for s in stages}), **common))
+        dag_svg=dag_svg(engine, {s["name"]: s["state"] for s in stages}, {s["name"]: s["message"] for s in stages}),
+        **common))
     for s in stages:
         (out / "stages" / f"{s['name']}.html").write_text(env.get_template("stage.html").render(
             title=s["name"], root="../", s=s, **common))

@@ -205,7 +205,14 @@ class Engine:
             try:
                 for index, name in enumerate(wanted):
                     self.observer.stage_started(name, index, len(wanted))
-                    state = self._run_stage(self.dag.stages[name], states, name in force, executor, run_id)
+                    try:
+                        state = self._run_stage(self.dag.stages[name], states, name in force, executor, run_id)
+                    except UserError as exc:
+                        # bad input stops the run: record where and why, so status and the QA site say it
+                        downstream = self.dag.dependents(name)
+                        self.catalog.record_stop(run_id, name, self._key_of(name, states), str(exc),
+                                                 [n for n in wanted[index + 1:] if n in downstream])
+                        raise
                     states[name] = state
                     self.catalog.record_stage(run_id, name, state.key, state.state, state.seconds, state.message,
                                               state.chunks_computed, state.chunks_reused)
@@ -219,6 +226,17 @@ class Engine:
                 self.catalog.flush_stats()
                 self.catalog.end_run(run_id, status)
         return run_id, [states[n] for n in wanted if n in states]
+
+    def _key_of(self, name: str, states: dict[str, StageState]) -> str | None:
+        """The stage's key from its inputs' states, or None where an input did not finish or the key itself fails."""
+        stage = self.dag.stages[name]
+        if not all(i in states and states[i].state in DONE for i in stage.spec.inputs):
+            return None
+        try:
+            return self.key_for(stage, self._input_digests(stage, {i: (states[i].key, states[i].digest)
+                                                                   for i in stage.spec.inputs}))
+        except UserError:
+            return None
 
     def _run_stage(self, stage: Stage, states: dict[str, StageState], forced: bool,
                    executor: Executor, run_id: int) -> StageState:

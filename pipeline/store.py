@@ -2,6 +2,7 @@
 
 Layout:
     <store>/catalog.sqlite            the catalog
+    <store>/history.jsonl             finished runs and QA decisions, append-only (what a catalog rebuild replays)
     <store>/lock                      the writer's lock
     <store>/tmp/                      work in progress (removed on success; left by a crash, swept by gc)
     <store>/<stage>/<key>/            a finished artifact with manifest.json
@@ -20,12 +21,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from .errors import UserError
 from .hashing import file_sha256, tree_digest
 
 MANIFEST = "manifest.json"
 LOG = "log.txt"
 CHUNK_META = "chunk.json"  # a chunk's items, metrics and timing: bookkeeping, not content
 REPORT_DIR = "report"
+HISTORY = "history.jsonl"  # beside the catalog: finished runs and QA decisions, append-only
 
 
 def is_content(rel: str) -> bool:
@@ -79,9 +82,31 @@ def replace_dir(tmp: Path, final: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+class StoreNotWritable(UserError):
+    """A command that must write found the store read-only (or otherwise unwritable)."""
+
+
 class ArtifactStore:
     def __init__(self, root: Path):
         self.root = root.resolve()
+
+    def require_writable(self, command: str) -> None:
+        """Raise StoreNotWritable, naming the store, unless a file can be made in it and its catalog opened for
+        writing (the store's folder is made where absent). Writes nothing that stays."""
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+            fd, probe = tempfile.mkstemp(prefix=".write-probe-", dir=self.root)
+            os.close(fd)
+            os.unlink(probe)
+            for existing in (self.catalog_path, self.root / HISTORY):
+                if existing.exists():
+                    with open(existing, "r+b"):
+                        pass
+        except OSError as exc:
+            raise StoreNotWritable(
+                f"the store {self.root} is not writable ({exc.strerror or exc}), and `facestudio {command}` writes "
+                "into it. Make it writable, or name another store with --store; status, show, lineage, report "
+                "and verify only read it") from None
 
     @property
     def tmp_root(self) -> Path:

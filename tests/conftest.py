@@ -138,10 +138,10 @@ class TinyRun:
 
 
 def _store_snapshot(root: Path) -> dict[str, object]:
-    """Every file of a store with its size and mtime, and the catalog's runs. The catalog file itself
-    is left out: a command that only reads (status, report, export-recording) still updates its stat cache."""
+    """Every file of a store with its size and mtime (the catalog's among them: a command that only reads writes
+    nothing, not even its stat cache), and the catalog's runs."""
     files = {p.relative_to(root).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns) for p in root.rglob("*")
-             if p.is_file() and not p.name.startswith(("catalog.sqlite", "lock"))}
+             if p.is_file() and not p.name.startswith("lock")}
     with sqlite3.connect(root / "catalog.sqlite") as db:
         files["catalog runs"] = db.execute("SELECT count(*) FROM runs").fetchone()[0]
     return files
