@@ -1,8 +1,13 @@
 """Calibration benchmarks on the demo rig's board captures: detection time per image, calibration time,
-and OpenCV's and mrcal's errors against the ground truth side by side."""
+and OpenCV's and mrcal's errors against the ground truth side by side.
+
+Knob (environment): FACESTUDIO_BENCH_PRESET, the synthetic preset whose rig and board captures are used (default
+demo: 200 captures x 12 cameras, some 140 s on 2 cores; tiny, 24 x 6, for a smoke test). Names end in the preset.
+"""
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -21,16 +26,17 @@ def calibrate_benchmarks() -> list[Result]:
 
     from .synthetic_rig import rig_captures
 
-    rig = rig_captures(REPO / "datasets" / "demo.yaml")
+    preset = os.environ.get("FACESTUDIO_BENCH_PRESET", "demo")
+    rig = rig_captures(REPO / "datasets" / f"{preset}.yaml")
     truth = {c.id: c for c in rig.cameras}
     images = sum(len(v) for v in rig.views.values())
     t0 = time.perf_counter()
     cal = calibrate(rig.views, rig.sizes, rig.board, rig.coefficients)
     opencv_s = time.perf_counter() - t0
     results = [
-        {"name": "calibrate.detect_ms_per_image.demo", "value": rig.detect_seconds_per_image * 1000, "unit": "ms",
+        {"name": f"calibrate.detect_ms_per_image.{preset}", "value": rig.detect_seconds_per_image * 1000, "unit": "ms",
          "details": {"images": images, "board": rig.board.text}},
-        {"name": "calibrate.opencv_seconds.demo", "value": opencv_s, "unit": "s",
+        {"name": f"calibrate.opencv_seconds.{preset}", "value": opencv_s, "unit": "s",
          "details": {"cameras": len(rig.cameras), "rms_px": cal.rig.rms, **ground_truth_errors(cal.cameras, truth)}},
     ]
     t0 = time.perf_counter()
@@ -45,5 +51,6 @@ def calibrate_benchmarks() -> list[Result]:
             details.update(errors)
     except CalibrationError as exc:
         details = {"failed": str(exc)}
-    results.append({"name": "calibrate.mrcal_seconds.demo", "value": time.perf_counter() - t0, "unit": "s", "details": details})
+    results.append({"name": f"calibrate.mrcal_seconds.{preset}", "value": time.perf_counter() - t0, "unit": "s",
+                    "details": details})
     return results

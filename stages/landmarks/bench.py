@@ -1,6 +1,15 @@
 """Landmark benchmarks on a synthetic preset (FACESTUDIO_BENCH_PRESET, default demo): the predictor alone
 beside dlib's bare predictor call on the same boxes (the paper's "one millisecond" anchor), the whole
-stage per camera-frame, and the stage with 1 and 2 worker processes."""
+stage per camera-frame, and the stage with 1 and 2 worker processes.
+
+Knobs (environment):
+    FACESTUDIO_BENCH_PRESET             the synthetic preset (default demo)
+    FACESTUDIO_BENCH_STORE              a store to reuse for the preset's stages up to landmark_predictor (default: a
+                                        fresh temporary one); the stage runs force landmarks there, which remakes its
+                                        artifact (the same files: the stage is deterministic)
+    FACESTUDIO_BENCH_LANDMARKS_WORKERS  the worker counts of the stage runs, a comma list (default "1,2"; "2" for a
+                                        smoke test: one stage run)
+"""
 
 from __future__ import annotations
 
@@ -32,8 +41,10 @@ def landmarks_benchmarks() -> list[Result]:
     preset = os.environ.get("FACESTUDIO_BENCH_PRESET", "demo")
     dataset = load_dataset(REPO / "datasets" / f"{preset}.yaml")
     results: list[Result] = []
+    workers_list = [int(x) for x in os.environ.get("FACESTUDIO_BENCH_LANDMARKS_WORKERS", "1,2").split(",") if x.strip()]
     with tempfile.TemporaryDirectory(prefix="fs-bench-landmarks-") as tmp:
-        with Engine(dataset, ArtifactStore(Path(tmp) / "store")) as engine:
+        store = Path(os.environ.get("FACESTUDIO_BENCH_STORE", Path(tmp) / "store"))
+        with Engine(dataset, ArtifactStore(store)) as engine:
             _, states = engine.run(until="landmark_predictor", executor=make_executor("local", 2, None))
             keys = {s.stage: s.key for s in states}
             capture = engine.store.artifact_dir("capture", keys["capture"])
@@ -63,7 +74,7 @@ def landmarks_benchmarks() -> list[Result]:
                  "target": f"<= {1.5 * bare_ms:.3g} (1.5 x dlib's bare call)",
                  "details": {"note": "Predictor.predict: the box conversion and the points to numpy"}},
             ]
-            for workers in (1, 2):
+            for workers in workers_list:
                 t0 = time.perf_counter()
                 _, states = engine.run(until="landmarks", force=["landmarks"], executor=make_executor("local", workers, None))
                 seconds = time.perf_counter() - t0

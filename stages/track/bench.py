@@ -2,7 +2,11 @@
 solve on 2 cores for landmarks-only and the full objective (E_img), against the camera count (6, 12 and
 32: the studio preset's). The 32-camera case cycles the preset's cameras, so the cost of 32 views is
 measured on real frames. FACESTUDIO_BENCH_STORE reuses a store that has the preset's stages up to
-facemodel and landmarks (default: a fresh temporary one)."""
+facemodel and landmarks (default: a fresh temporary one).
+
+Knobs for a smoke test (environment): FACESTUDIO_BENCH_CAMERAS, the camera counts, a comma list (default
+"6,12,32"), and FACESTUDIO_BENCH_TRACK_FRAMES, the frames solved per case (default 16, at most the first take's).
+"""
 
 from __future__ import annotations
 
@@ -17,6 +21,12 @@ from pipeline.benchmarks import Result, benchmark
 
 REPO = Path(__file__).resolve().parents[2]
 CAMERA_COUNTS = (6, 12, 32)
+FRAMES = 16  # solved per case
+
+
+def bench_cameras() -> list[int]:
+    env = os.environ.get("FACESTUDIO_BENCH_CAMERAS")
+    return [int(x) for x in env.split(",") if x.strip()] if env is not None else list(CAMERA_COUNTS)
 
 
 @benchmark("track")
@@ -54,12 +64,12 @@ def track_benchmarks() -> list[Result]:
             model = FaceModel.load(folder["facemodel"] / "model.npz")
             spread = model.spread
             take = next(iter(session.takes))
-            frames = np.arange(min(16, session.takes[take]))
+            frames = np.arange(min(int(os.environ.get("FACESTUDIO_BENCH_TRACK_FRAMES", FRAMES)), session.takes[take]))
             lm = LandmarksArtifact.load(folder["landmarks"]).take(take)
             gray = [[_grey_frame(folder["capture"], take, cam, f) for cam in session.cameras] for f in frames]
             samples = sample_vertices(model.basis, spread, p.image_samples)
             truth = ground_truth(folder["capture"])
-            for count in CAMERA_COUNTS:
+            for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
                 cameras = [all_cameras[i] for i in pick]
                 for objective in ("landmarks", "full"):
