@@ -2,6 +2,8 @@
 
 SPEC strings: `chessboard:9x6[:25mm]` (inner corners x, y; square size) or
 `charuco:5x7:40mm:30mm:DICT_6X6_250[:legacy]` (squares x, squares y, square, marker, dictionary).
+Smallest sizes: a chessboard of 3x3 inner corners (OpenCV's corner finder refuses fewer than 3 either way),
+a ChArUco board of 2x2 squares (with fewer it holds no inner corner).
 Board coordinates (docs/conventions.md): metres, origin at the board's top-left corner, x right, y down,
 z into the board.
 """
@@ -82,9 +84,15 @@ def parse_board(spec: str) -> BoardSpec:
         kind = parts[0].lower()
         if kind == "chessboard" and len(parts) in (2, 3):
             cols, rows = _size(parts[1])
+            if cols < 3 or rows < 3:
+                raise ValueError(f"a chessboard of {cols}x{rows} inner corners is too small: OpenCV finds a pattern of "
+                                 "at least 3x3 inner corners (the size counts inner corners, not squares)")
             return BoardSpec("chessboard", cols, rows, _length(parts[2]) if len(parts) == 3 else 1.0)
         if kind == "charuco" and len(parts) in (5, 6):
             cols, rows = _size(parts[1])
+            if cols < 2 or rows < 2:
+                raise ValueError(f"a ChArUco board of {cols}x{rows} squares holds no inner corner: it needs at least "
+                                 "2x2 squares (the size counts squares)")
             dictionary = parts[4].upper()
             if not hasattr(cv2.aruco, dictionary) or not dictionary.startswith("DICT_"):
                 raise ValueError(f"unknown ArUco dictionary {parts[4]!r}")

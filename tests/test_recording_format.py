@@ -176,6 +176,13 @@ def _edit_session(root: Path, **changes) -> None:
     (root / "session.yaml").write_text(yaml.safe_dump(data))
 
 
+def _at(root: Path, needle: str, nth: int = 1) -> str:
+    """`<root>/session.yaml:<line>`, the line of the nth line holding `needle`."""
+    path = root / "session.yaml"
+    lines = [i for i, line in enumerate(path.read_text().splitlines(), 1) if needle in line]
+    return f"{path}:{lines[nth - 1]}"
+
+
 def test_session_yaml_missing(tmp_path):
     root = tmp_path / "rec"
     make_recording(root)
@@ -194,21 +201,21 @@ def test_session_yaml_field_of_the_wrong_type(tmp_path):
     root = tmp_path / "rec"
     make_recording(root)
     _edit_session(root, fps="fast")
-    assert_one_clear_error(tmp_path, root, f"{root / 'session.yaml'}: fps: ")
+    assert_one_clear_error(tmp_path, root, f"{_at(root, 'fps:')}: fps: Input should be a valid number")
 
 
 def test_unknown_units(tmp_path):
     root = tmp_path / "rec"
     make_recording(root)
     _edit_session(root, units="inch")
-    assert_one_clear_error(tmp_path, root, f"{root / 'session.yaml'}: units 'inch' must be m, cm or mm")
+    assert_one_clear_error(tmp_path, root, f"{_at(root, 'units:')}: units 'inch' must be m, cm or mm")
 
 
 def test_camera_listed_twice(tmp_path):
     root = tmp_path / "rec"
     make_recording(root)
     _edit_session(root, cameras=[*CAMERAS, CAMERAS[0]])
-    assert_one_clear_error(tmp_path, root, f"{root / 'session.yaml'}: camera 'cam_a' is listed twice")
+    assert_one_clear_error(tmp_path, root, f"{_at(root, '- cam_a', nth=2)}: camera 'cam_a' is listed twice")
 
 
 def test_take_folder_missing(tmp_path):
@@ -260,3 +267,197 @@ def test_video_whose_stream_breaks_off(tmp_path):
     stderr = assert_one_clear_error(tmp_path, root, re.compile(re.escape(f"{video}: the video breaks off after ")
                                                                + r"(\d) frames"))
     assert int(re.search(r"breaks off after (\d) frames", stderr).group(1)) < 8
+
+
+# --- hostile and bad input (issue 12) ---
+
+def flip_media_bytes(path: Path, frame: int | None = None, count: int = 64) -> int:
+    """Invert `count` bytes in the middle of one packet's data, the container (its index, every packet's size and
+    place) untouched: the packet of `frame`, or by default the one holding the middle of the mdat payload.
+    Returns the number of the frame that packet holds."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        tb, rate, start = stream.time_base, stream.average_rate, stream.start_time or 0
+        packets = [(p.pos, p.size, round((p.pts - start) * tb * rate)) for p in container.demux(stream) if p.size]
+    middle = (packets[0][0] + packets[-1][0] + packets[-1][1]) // 2
+    pos, size, number = next(p for p in packets if (p[2] == frame if frame is not None else p[0] <= middle < p[0] + p[1]))
+    data = bytearray(path.read_bytes())
+    at = pos + size // 2 - count // 2
+    data[at:at + count] = bytes(b ^ 0xFF for b in data[at:at + count])
+    path.write_bytes(bytes(data))
+    return number
+
+
+def moving(n: int, seed: int) -> list[np.ndarray]:
+    """n frames of one noise picture sliding right a pixel a frame: later frames are predicted from earlier ones."""
+    big = cv2.GaussianBlur(np.random.default_rng(seed).integers(0, 256, (HEIGHT, WIDTH + n, 3), dtype=np.uint8), (5, 5), 0)
+    return [np.ascontiguousarray(big[:, n - i:n - i + WIDTH]) for i in range(n)]
+
+
+@pytest.mark.parametrize("frame", [None, 4])  # the middle of the mdat payload (in the keyframe), a predicted frame
+def test_corrupt_video_names_the_file_and_the_damaged_frames(tmp_path, frame):
+    """Bytes inverted inside one packet's media data: the file opens and all 8 frames decode without an exception
+    (ingest used to take them silently), but the decoder had to conceal errors in that frame, and the frames after
+    it, up to the next keyframe, are predicted from it."""
+    import av
+
+    from stages.capture.recording import write_video
+
+    root = tmp_path / "rec"
+    make_recording(root, takes={"t1": 8})
+    video = root / "takes" / "t1" / "cam_b.mp4"
+    write_video(video, moving(8, 7), 25)
+    with av.open(str(video)) as container:
+        clean = [f.to_ndarray(format="yuv420p") for f in container.decode(video=0)]
+    hit = flip_media_bytes(video, frame)
+    assert hit == (frame if frame is not None else 0)
+    with av.open(str(video)) as container:
+        assert container.streams.video[0].frames == 8
+        decoded = [f.to_ndarray(format="yuv420p") for f in container.decode(video=0)]
+    assert len(decoded) == 8
+    garbled = [i for i, (a, b) in enumerate(zip(decoded, clean)) if not np.array_equal(a, b)]
+    # the keyframe, and every frame after it; frame 4, and the B-frames 1-3 decoded after it, and every later frame
+    assert garbled == list(range(hit if frame is None else 1, 8))
+    assert_one_clear_error(tmp_path, root, f"{video}: corrupt video: the decoder found errors in frame {hit} (frames "
+                                           f"{garbled[0]}-7, decoded after it up to the next keyframe, may be damaged "
+                                           "by it)")
+
+
+def test_png_take_with_a_frame_of_another_size(tmp_path):
+    """Every frame's size is checked (from its PNG header), not only the first one's."""
+    root = tmp_path / "rec"
+    make_recording(root, png_takes=("t1",))
+    odd = root / "takes" / "t1" / "cam_b" / "000003.png"
+    cv2.imwrite(str(odd), np.zeros((HEIGHT // 2, WIDTH // 2, 3), np.uint8))
+    assert_one_clear_error(tmp_path, root, f"{odd}: resolution 32x24, but session.yaml says 64x48 "
+                                           "(take 't1', camera 'cam_b': 1 of 6 frames differ)")
+
+
+def test_png_frame_sizes_are_read_from_the_header_alone(tmp_path, monkeypatch):
+    """Validation reads 24 bytes of each frame, not the image: a frame whose pixel data is cut off still passes
+    validation (its decode at ingest fails, naming it)."""
+    from stages.capture import recording
+
+    root = tmp_path / "rec"
+    make_recording(root, png_takes=("t1",))
+    frame = root / "takes" / "t1" / "cam_a" / "000002.png"
+    frame.write_bytes(frame.read_bytes()[:40])
+    monkeypatch.setattr(recording.cv2, "imread", lambda *a, **k: pytest.fail("validation decoded an image"))
+    validated = recording.validate_recording(root)
+    assert validated.frame_counts == {"t1": 6}
+
+
+@pytest.mark.parametrize("frame_name", ["{:06d}.png", "{}.png"])
+def test_png_take_with_a_gap_in_its_frame_numbers(tmp_path, frame_name):
+    """Frames 0, 1, 2, 4, 5, 6: as many as the other camera's, but frame 3 is missing; closing the gap up would shift
+    every later frame against the other camera."""
+    root = tmp_path / "rec"
+    make_recording(root, png_takes=("t1",), frame_name=frame_name)
+    folder = root / "takes" / "t1" / "cam_b"
+    (folder / frame_name.format(3)).unlink()
+    shutil.copy(folder / frame_name.format(5), folder / frame_name.format(6))
+    assert_one_clear_error(tmp_path, root, f"{folder}: take 't1', camera 'cam_b': frame 3 missing between 0 and 6")
+
+
+def test_png_take_with_a_frame_number_twice(tmp_path):
+    root = tmp_path / "rec"
+    make_recording(root, png_takes=("t1",), frame_name="{}.png")
+    folder = root / "takes" / "t1" / "cam_a"
+    (folder / "5.png").rename(folder / "004.png")  # 4.png and 004.png: both frame 4
+    stderr = assert_one_clear_error(tmp_path, root, re.compile(r"take 't1', camera 'cam_a': frame number 4 again"))
+    assert str(folder) in stderr
+
+
+@pytest.mark.parametrize("value, message", [(".nan", "fps: Input should be a finite number (got nan)"),
+                                            (".inf", "fps: Input should be a finite number (got inf)"),
+                                            ("-.inf", "fps: Input should be a finite number (got -inf)"),
+                                            ("0", "fps: Input should be greater than 0 (got 0)"),
+                                            ("-25", "fps: Input should be greater than 0 (got -25)")])
+def test_fps_must_be_a_finite_positive_number(tmp_path, value, message):
+    root = tmp_path / "rec"
+    make_recording(root)
+    path = root / "session.yaml"
+    path.write_text(re.sub(r"(?m)^fps: .*$", f"fps: {value}", path.read_text()))
+    assert_one_clear_error(tmp_path, root, f"{_at(root, 'fps:')}: {message}")
+
+
+@pytest.mark.parametrize("camera", ["03", "3cam", "cam.a", "cam a", "-cam"])
+def test_camera_ids_are_validated_at_ingest(tmp_path, camera):
+    """A camera id starts with a letter or '_' and goes on in letters, digits, '_', '-' (docs/recording-format.md):
+    `03` used to pass ingest and break calibrate's cameras.yaml export after the full solve."""
+    root = tmp_path / "rec"
+    make_recording(root)
+    (root / "takes" / "t1" / "cam_a.mp4").rename(root / "takes" / "t1" / f"{camera}.mp4")
+    (root / "calib" / "cam_a").rename(root / "calib" / camera)
+    _edit_session(root, cameras=[camera, "cam_b"])
+    first_item = int(_at(root, "cameras:").rsplit(":", 1)[1]) + 1  # `- '03'`, the line below `cameras:`
+    assert_one_clear_error(tmp_path, root, f"{root / 'session.yaml'}:{first_item}: camera id {camera!r} must start "
+                                           "with a letter or '_'")
+
+
+def test_camera_ids_that_are_valid(tmp_path):
+    root = tmp_path / "rec"
+    make_recording(root)
+    for old, new in (("cam_a", "_cam-A1"), ("cam_b", "B")):
+        (root / "takes" / "t1" / f"{old}.mp4").rename(root / "takes" / "t1" / f"{new}.mp4")
+        (root / "calib" / old).rename(root / "calib" / new)
+    _edit_session(root, cameras=["_cam-A1", "B"])
+    assert Session.load(capture_artifact(tmp_path, root)).cameras == ("_cam-A1", "B")
+
+
+@pytest.mark.parametrize("spec, message", [
+    ("chessboard:0x0", "a chessboard of 0x0 inner corners is too small"),
+    ("chessboard:1x5:25mm", "a chessboard of 1x5 inner corners is too small"),
+    ("chessboard:9x2", "a chessboard of 9x2 inner corners is too small"),
+    ("charuco:1x5:40mm:30mm:DICT_6X6_250", "a ChArUco board of 1x5 squares holds no inner corner"),
+    ("charuco:5x1:40mm:30mm:DICT_6X6_250", "a ChArUco board of 5x1 squares holds no inner corner"),
+    ("charuco:0x0:40mm:30mm:DICT_6X6_250", "a ChArUco board of 0x0 squares holds no inner corner"),
+])
+def test_parse_board_refuses_boards_without_a_usable_inner_corner(spec, message):
+    from calibration.boards import parse_board
+    from calibration.errors import CalibrationError
+
+    with pytest.raises(CalibrationError) as err:
+        parse_board(spec)
+    assert str(err.value).startswith(f"board spec {spec!r}: {message}")
+
+
+@pytest.mark.parametrize("spec, corners", [("chessboard:3x3", 9), ("charuco:2x2:40mm:30mm:DICT_6X6_250", 1)])
+def test_the_smallest_boards_reach_opencv_without_a_crash(spec, corners):
+    from calibration.boards import detect, parse_board
+
+    board = parse_board(spec)
+    assert len(board.object_points()) == corners
+    gray = board.image(4000, 0.01)
+    assert len(detect(board, gray)) in (0, corners)
+
+
+def test_a_board_too_small_in_session_yaml(tmp_path):
+    root = tmp_path / "rec"
+    make_recording(root)
+    _edit_session(root, board="chessboard:0x0")
+    assert_one_clear_error(tmp_path, root, f"{_at(root, 'board:')}: board spec 'chessboard:0x0': a chessboard of 0x0 "
+                                           "inner corners is too small")
+
+
+def test_decode_workers_below_one_fail_when_the_spec_is_loaded(tmp_path):
+    """capture's decode_workers: 0 (a thread pool of none) is refused at load, naming the spec's line."""
+    from pipeline.errors import SpecError
+    from pipeline.spec import load_dataset
+
+    root = tmp_path / "rec"
+    make_recording(root)
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(yaml.safe_dump({"name": "hand-made", "dag": str(REPO / "dag.yaml"), "sources": {"recording": str(root)},
+                                    "params": {"capture": {"mode": "recording", "decode_workers": 0}}}))
+    line = next(i for i, text in enumerate(spec.read_text().splitlines(), 1) if "decode_workers" in text)
+    with pytest.raises(SpecError) as err:
+        load_dataset(spec)
+    assert str(err.value).startswith(f"{spec}:{line}: ")
+    assert "capture.decode_workers" in str(err.value) and "greater than or equal to 1" in str(err.value)
+    proc = facestudio("run", "--dataset", str(spec), "--store", str(tmp_path / "s"), "--until", "capture",
+                      check=False, timeout=120)
+    assert proc.returncode == 2 and f"{spec}:{line}: " in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert not list((tmp_path / "s").glob("capture/*/manifest.json"))

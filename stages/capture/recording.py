@@ -14,6 +14,7 @@ Ingest decodes every video once into the frame store, `frames/<take>/<camera>/<f
 from __future__ import annotations
 
 import re
+import struct
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -23,15 +24,20 @@ from pathlib import Path
 import cv2
 import numpy as np
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from calibration.boards import parse_board
 from calibration.errors import CalibrationError
 from pipeline.errors import UserError
+from pipeline.yamlfile import load_yaml
 
 from .session import Session
 
 TAKE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+# A camera id names folders and files, and is a key of calibrate's cameras.yaml (OpenCV's FileStorage takes keys
+# that start with a letter or '_' and go on in letters, digits, '_', '-' or spaces) and a word of COLMAP's
+# images.txt (no spaces): `03` passed ingest and broke calibrate after its full solve.
+CAMERA_ID = re.compile(r"^[A-Za-z_][A-Za-z0-9_-]*$")
 PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
 
 
@@ -40,7 +46,7 @@ class StudioSession(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     actor: str
-    fps: float
+    fps: float = Field(gt=0, allow_inf_nan=False)  # .nan and .inf are YAML floats
     units: str = "m"
     cameras: list[str]
     resolution: tuple[int, int]  # width, height of every camera
@@ -54,7 +60,14 @@ class StudioSession(BaseModel):
         return value
 
 
+def _at(path: Path, loc: tuple) -> str:
+    """`path:line` of the value at loc in a YAML file that parses (`path` alone where it is not found)."""
+    line = load_yaml(path).line(loc)
+    return f"{path}:{line}" if line else str(path)
+
+
 def read_session(root: Path) -> StudioSession:
+    """session.yaml, validated; each problem is one UserError naming the file and the line of the value."""
     path = root / "session.yaml"
     if not path.exists():
         raise UserError(f"{path}: missing: a recording starts with session.yaml (actor, fps, cameras, resolution, board)")
@@ -69,14 +82,20 @@ def read_session(root: Path) -> StudioSession:
         session = StudioSession.model_validate(data)
     except ValidationError as exc:
         err = exc.errors()[0]
-        raise UserError(f"{path}: {'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+        loc = tuple(err["loc"])
+        got = f" (got {err['input']!r})" if not isinstance(err.get("input"), (dict, list)) else ""
+        raise UserError(f"{_at(path, loc)}: {'.'.join(map(str, loc)) or 'document'}: {err['msg']}{got}") from None
     except CalibrationError as exc:  # the board spec, from the validator
-        raise UserError(f"{path}: {exc}") from None
+        raise UserError(f"{_at(path, ('board',))}: {exc}") from None
+    for i, cam in enumerate(session.cameras):
+        if not CAMERA_ID.match(cam):
+            raise UserError(f"{_at(path, ('cameras', i))}: camera id {cam!r} must start with a letter or '_' and go on "
+                            "in letters, digits, '_' or '-' (it names files and is a key of calibrate's cameras.yaml)")
     if len(set(session.cameras)) != len(session.cameras):
-        dup = next(c for c in session.cameras if session.cameras.count(c) > 1)
-        raise UserError(f"{path}: camera {dup!r} is listed twice")
+        i, dup = next((i, c) for i, c in enumerate(session.cameras) if c in session.cameras[:i])
+        raise UserError(f"{_at(path, ('cameras', i))}: camera {dup!r} is listed twice")
     if session.units not in ("m", "mm", "cm"):
-        raise UserError(f"{path}: units {session.units!r} must be m, cm or mm")
+        raise UserError(f"{_at(path, ('units',))}: units {session.units!r} must be m, cm or mm")
     return session
 
 
@@ -93,9 +112,10 @@ def _take_sources(root: Path, session: StudioSession) -> list[TakeSource]:
     folders = sorted(p.name for p in takes_dir.iterdir() if p.is_dir() and not p.name.startswith("."))
     names = session.takes if session.takes is not None else folders
     seen: dict[str, str] = {}
-    for name in names:
+    for i, name in enumerate(names):
         if name.lower() in seen:
-            raise UserError(f"{root / 'session.yaml'}: duplicate take id {name!r} (also {seen[name.lower()]!r}); "
+            where = _at(root / "session.yaml", ("takes", i)) if session.takes is not None else root / "session.yaml"
+            raise UserError(f"{where}: duplicate take id {name!r} (also {seen[name.lower()]!r}); "
                             "take ids must be unique, ignoring case")
         seen[name.lower()] = name
         if not TAKE_ID.match(name):
@@ -140,6 +160,78 @@ def _frames_of(path: Path) -> list[Path]:
     return sorted((p for p in path.iterdir() if p.suffix.lower() == ".png"), key=natural)
 
 
+def _frame_number(path: Path) -> int | None:
+    """The frame number in a PNG frame's name: its last run of digits (`000012.png`, `12.png`, `cam_a_0012.png`)."""
+    digits = re.findall(r"\d+", path.stem)
+    return int(digits[-1]) if digits else None
+
+
+def _ranges(numbers: list[int], most: int = 8) -> str:
+    """Sorted numbers as `3, 7-9, 12` (the first `most` runs, then how many numbers in all)."""
+    runs: list[list[int]] = []
+    for k in numbers:
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    text = ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:most])
+    return text + (f", ... ({len(numbers)} in all)" if len(runs) > most else "")
+
+
+def _check_frame_numbers(take: str, cam: str, folder: Path, frames: list[Path]) -> None:
+    """The frames of a PNG take are numbered without gaps or repeats: the frame store numbers them 0, 1, ...
+    in order, so a missing number would shift every later frame against the other cameras."""
+    numbers = [_frame_number(p) for p in frames]
+    if None in numbers:
+        raise UserError(f"{frames[numbers.index(None)]}: take {take!r}, camera {cam!r}: the frame's name has no "
+                        "frame number (PNG frames are named <frame>.png, e.g. 000000.png)")
+    first: dict[int, Path] = {}
+    for p, k in zip(frames, numbers):
+        if k in first:
+            raise UserError(f"{p}: take {take!r}, camera {cam!r}: frame number {k} again (also {first[k].name})")
+        first[k] = p
+    lo, hi = min(numbers), max(numbers)
+    missing = sorted(set(range(lo, hi + 1)) - set(numbers))
+    if missing:
+        raise UserError(f"{folder}: take {take!r}, camera {cam!r}: frame{'s' if len(missing) > 1 else ''} "
+                        f"{_ranges(missing)} missing between {lo} and {hi}: every later frame would shift "
+                        "against the other cameras")
+    if numbers != sorted(numbers):
+        i = next(i for i in range(1, len(numbers)) if numbers[i] < numbers[i - 1])
+        raise UserError(f"{frames[i]}: take {take!r}, camera {cam!r}: frame names sort as {frames[i - 1].name} before "
+                        f"{frames[i].name}, against their frame numbers: name the frames alike")
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    """Width and height from a PNG's IHDR chunk (the first 24 bytes), without decoding the image."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(24)
+    except OSError as exc:
+        raise UserError(f"{path}: unreadable image ({exc.strerror})") from None
+    if len(head) < 24 or head[:8] != PNG_SIGNATURE or head[12:16] != b"IHDR":
+        raise UserError(f"{path}: not a PNG image (no PNG header)")
+    width, height = struct.unpack(">II", head[16:24])
+    return width, height
+
+
+def _check_png_take(take: str, cam: str, folder: Path, frames: list[Path], resolution: tuple[int, int]) -> None:
+    """Every frame of a PNG take has session.yaml's resolution (read from the PNG headers)."""
+    res = tuple(resolution)
+    sizes = [_png_size(p) for p in frames]
+    bad = [i for i, size in enumerate(sizes) if size != res]
+    if not bad:
+        return
+    if len(bad) == len(frames) and len(set(sizes)) == 1:  # the camera's frames all alike: the folder is wrong
+        raise UserError(f"{folder}: resolution {sizes[0][0]}x{sizes[0][1]}, but session.yaml says {res[0]}x{res[1]}")
+    i = bad[0]
+    raise UserError(f"{frames[i]}: resolution {sizes[i][0]}x{sizes[i][1]}, but session.yaml says {res[0]}x{res[1]} "
+                    f"(take {take!r}, camera {cam!r}: {len(bad)} of {len(frames)} frames differ)")
+
+
 @dataclass
 class ValidatedRecording:
     root: Path
@@ -162,17 +254,16 @@ def validate_recording(root: Path) -> ValidatedRecording:
                 frames = _frames_of(path)
                 if not frames:
                     raise UserError(f"{path}: no PNG frames")
-                img = cv2.imread(str(frames[0]), cv2.IMREAD_UNCHANGED)
-                if img is None:
-                    raise UserError(f"{frames[0]}: unreadable image")
-                n, size = len(frames), (img.shape[1], img.shape[0])
+                _check_frame_numbers(take.name, cam, path, frames)
+                _check_png_take(take.name, cam, path, frames, session.resolution)
+                n = len(frames)
             else:
                 n, rate, size = _video_info(path)
                 if abs(rate - session.fps) > 0.01 * session.fps:
                     raise UserError(f"{path}: {rate:g} fps, but session.yaml says {session.fps:g}")
-            if tuple(size) != tuple(session.resolution):
-                raise UserError(f"{path}: resolution {size[0]}x{size[1]}, but session.yaml says "
-                                f"{session.resolution[0]}x{session.resolution[1]}")
+                if tuple(size) != tuple(session.resolution):
+                    raise UserError(f"{path}: resolution {size[0]}x{size[1]}, but session.yaml says "
+                                    f"{session.resolution[0]}x{session.resolution[1]}")
             per_cam[cam] = n
         if len(set(per_cam.values())) > 1:
             lo = min(per_cam, key=per_cam.get)
@@ -190,20 +281,76 @@ def validate_recording(root: Path) -> ValidatedRecording:
 
 
 def _decode_video(path: Path, out_dir: Path, expected: int) -> int:
+    """Decode every frame into out_dir/<n:06d>.png. Damaged media data is an error naming the frames: the
+    decoder conceals what it cannot decode and goes on (a frame it flags corrupt), or refuses a packet, and
+    the frames after a damaged one, up to the next keyframe, are predicted from it. Bit errors the H.264
+    syntax cannot tell from data (it has no checksums) decode without a sign and cannot be found."""
     import av
 
     out_dir.mkdir(parents=True, exist_ok=True)
     n = 0
+    damaged: list[int] = []  # frame numbers the decoder flagged corrupt or whose packet it refused
+    refused: list[int] = []  # indices of refused packets among those with data
+    first_error = ""
+    order: list[tuple[int, bool]] = []  # (frame number, keyframe) of each packet with data, in decode order
     try:
         with av.open(str(path)) as container:
-            for frame in container.decode(video=0):
-                cv2.imwrite(str(out_dir / f"{n:06d}.png"), _to_bgr(frame), PNG_PARAMS)
-                n += 1
-    except av.error.FFmpegError as exc:
+            stream = container.streams.video[0]
+            rate = stream.average_rate or stream.guessed_rate
+            start = stream.start_time or 0
+
+            def number(pts: int | None, fallback: int) -> int:  # the frame's number in the file, from its time
+                if pts is None or not rate or stream.time_base is None:
+                    return fallback
+                return round((pts - start) * stream.time_base * rate)
+
+            for packet in container.demux(stream):
+                if packet.size:
+                    order.append((number(packet.pts, len(order)), packet.is_keyframe))
+                try:
+                    frames = packet.decode()
+                except av.error.FFmpegError as exc:
+                    if packet.size:
+                        refused.append(len(order) - 1)
+                        damaged.append(order[-1][0])
+                    first_error = first_error or str(exc)
+                    continue
+                for frame in frames:
+                    if frame.is_corrupt:
+                        damaged.append(number(frame.pts, n))
+                    if not damaged:  # once damaged, only decode on, to name every damaged frame
+                        cv2.imwrite(str(out_dir / f"{n:06d}.png"), _to_bgr(frame), PNG_PARAMS)
+                    n += 1
+    except av.error.FFmpegError as exc:  # the container itself breaks off
         raise UserError(f"{path}: the video breaks off after {n} frames ({exc})") from None
+    if refused and refused == list(range(refused[0], len(order))):  # every packet from the first refused one on
+        raise UserError(f"{path}: the video breaks off after {n} frames ({first_error})")
+    if first_error and not damaged:  # only the decoder's flush failed
+        raise UserError(f"{path}: the video breaks off after {n} frames ({first_error})")
+    if damaged:
+        raise UserError(f"{path}: corrupt video: {_damage(sorted(set(damaged)), order)}; "
+                        "copy the file from the camera again or re-export it")
     if n != expected:
         raise UserError(f"{path}: decoded {n} frames, but its header says {expected}: truncated or corrupt video")
     return n
+
+
+def _damage(damaged: list[int], order: list[tuple[int, bool]]) -> str:
+    """`the decoder found errors in frame 4 (frames 1-7, decoded after it up to the next keyframe, may be
+    damaged by it)`: a frame predicts from frames decoded before it, which with B-frames can be later ones."""
+    decoded = [k for k, _ in order]
+    spoilt = set(damaged)
+    for k in damaged:
+        if k in decoded:
+            i = decoded.index(k)
+            j = next((j for j in range(i + 1, len(order)) if order[j][1]), len(order))
+            spoilt.update(decoded[i:j])
+    one = len(damaged) == 1
+    text = f"the decoder found errors in frame{'' if one else 's'} {_ranges(damaged)}"
+    if len(spoilt) > len(damaged):
+        text += (f" (frames {_ranges(sorted(spoilt))}, decoded after {'it' if one else 'them'} up to the next keyframe, "
+                 f"may be damaged by {'it' if one else 'them'})")
+    return text
 
 
 def _to_bgr(frame) -> np.ndarray:
