@@ -23,7 +23,7 @@ from typing import Any, Protocol
 from .context import InputArtifact, Item, Progress, StageContext
 from .dag import ensure_pythonpath
 from .sources import SourceSet
-from .store import CHUNK_META, LOG, hash_tree
+from .store import CHUNK_META, LOG, ArtifactLogHandler, disk_full_cause, hash_tree
 
 
 @dataclass(frozen=True)
@@ -50,7 +50,7 @@ def chunk_logger(name: str, path: Path) -> tuple[logging.Logger, logging.Handler
     log = logging.getLogger(f"facestudio.chunk.{name}.{os.getpid()}")
     log.setLevel(logging.INFO)
     log.propagate = False
-    handler = logging.FileHandler(path, encoding="utf-8")
+    handler = ArtifactLogHandler(path, encoding="utf-8")
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
     log.addHandler(handler)
     return log, handler
@@ -98,6 +98,21 @@ def execute_chunk(task: ChunkTask) -> dict[str, Any]:
             raise
         shutil.rmtree(tmp, ignore_errors=True)  # another worker published the same chunk first
     return meta
+
+
+DISK_FULL_RESULT = "disk full"  # a Dask chunk's answer in place of its metadata: [errno, strerror, filename]
+
+
+def execute_chunk_on_dask(task: ChunkTask) -> dict[str, Any]:
+    """execute_chunk, with a full disk returned rather than raised: a raising task makes every Dask worker log
+    "Compute Failed" with its traceback, and a full disk is to be one message (DaskExecutor raises it again)."""
+    try:
+        return execute_chunk(task)
+    except OSError as exc:
+        cause = disk_full_cause(exc)
+        if cause is None:
+            raise
+        return {DISK_FULL_RESULT: [cause.errno, cause.strerror, cause.filename]}
 
 
 Done = Callable[[dict[str, Any]], None]
@@ -154,6 +169,8 @@ class LocalExecutor:
             processes = getattr(self.pool, "_processes", None) or {}  # ProcessPoolExecutor's own, by pid
             for process in list(processes.values()):
                 process.terminate()
+            for process in list(processes.values()):
+                process.join(timeout=10)  # gone before the runner removes what they left in tmp/
             self.pool.shutdown(wait=False, cancel_futures=True)
             self.pool = None
             raise
@@ -183,10 +200,13 @@ class DaskExecutor:
     def run(self, tasks: list[ChunkTask], on_done: Done) -> None:
         from distributed import as_completed
 
-        futures = self.client.map(execute_chunk, tasks, pure=False)
+        futures = self.client.map(execute_chunk_on_dask, tasks, pure=False)
         try:
             for fut in as_completed(futures):
-                on_done(fut.result())
+                meta = fut.result()
+                if DISK_FULL_RESULT in meta:
+                    raise OSError(*meta[DISK_FULL_RESULT])
+                on_done(meta)
         except BaseException:
             self.client.cancel(futures)
             raise

@@ -29,7 +29,18 @@ from .maintenance import mismatched_files
 from .sources import SourceSet, glob_regex, select_sources
 from .spec import Dataset
 from .states import DONE, RunState, RunStatus
-from .store import CHUNK_META, LOG, ArtifactStore, content_digest, hash_tree, link_tree
+from .store import (
+    CHUNK_META,
+    LOG,
+    ArtifactLogHandler,
+    ArtifactStore,
+    DiskFull,
+    content_digest,
+    disk_full_cause,
+    disk_full_error,
+    hash_tree,
+    link_tree,
+)
 
 log = logging.getLogger("facestudio")
 
@@ -208,10 +219,14 @@ class Engine:
                     try:
                         state = self._run_stage(self.dag.stages[name], states, name in force, executor, run_id)
                     except UserError as exc:
-                        # bad input stops the run: record where and why, so status and the QA site say it
+                        # bad input (or a full disk) stops the run: record where and why, so status and the QA
+                        # site say it
                         downstream = self.dag.dependents(name)
-                        self.catalog.record_stop(run_id, name, self._key_of(name, states), str(exc),
-                                                 [n for n in wanted[index + 1:] if n in downstream])
+                        blocked = [n for n in wanted[index + 1:] if n in downstream]
+                        if isinstance(exc, DiskFull):
+                            self._record_disk_full(run_id, name, self._key_of(name, states), str(exc), blocked)
+                        else:
+                            self.catalog.record_stop(run_id, name, self._key_of(name, states), str(exc), blocked)
                         raise
                     states[name] = state
                     self.catalog.record_stage(run_id, name, state.key, state.state, state.seconds, state.message,
@@ -226,6 +241,14 @@ class Engine:
                 self.catalog.flush_stats()
                 self.catalog.end_run(run_id, status)
         return run_id, [states[n] for n in wanted if n in states]
+
+    def _record_disk_full(self, run_id: int, stage: str, key: str | None, message: str, blocked: list[str]) -> None:
+        """A run that a full disk stopped at `stage`: the stage failed with the message (not "bad input"), its
+        dependents blocked naming it; end_run writes the run's history line."""
+        with self.catalog.transaction():
+            self.catalog.record_stage(run_id, stage, key, RunState.FAILED, 0.0, message)
+            for name in blocked:
+                self.catalog.record_stage(run_id, name, None, RunState.BLOCKED, 0.0, f"not run: {stage} failed ({message})")
 
     def _key_of(self, name: str, states: dict[str, StageState]) -> str | None:
         """The stage's key from its inputs' states, or None where an input did not finish or the key itself fails."""
@@ -293,10 +316,19 @@ class Engine:
                  forced: bool, executor: Executor, run_id: int) -> tuple[StageState, dict[str, Any] | None]:
         name = stage.name
         self.check_inputs(stage, states)
-        tmp = self.store.new_tmp(name)
+        tmp = None
+        try:
+            tmp = self.store.new_tmp(name)
+            handler = ArtifactLogHandler(tmp / LOG, encoding="utf-8")
+        except OSError as exc:
+            cause = disk_full_cause(exc)
+            if tmp is not None:
+                shutil.rmtree(tmp, ignore_errors=True)
+            if cause is None:
+                raise
+            raise disk_full_error(name, cause, tmp or self.store.tmp_root) from None
         logger = logging.getLogger(f"facestudio.stage.{name}")
         logger.setLevel(logging.INFO)
-        handler = logging.FileHandler(tmp / LOG, encoding="utf-8")
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         logger.addHandler(handler)
         started = time.perf_counter()
@@ -342,6 +374,13 @@ class Engine:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         except Exception as exc:
+            cause = disk_full_cause(exc)
+            if cause is not None:
+                # a full disk: one message and no artifact. Nothing is kept in failed/ (there is no room for
+                # it); the tmp folder goes first, so that the catalog has room to record the failure
+                handler.close()
+                shutil.rmtree(tmp, ignore_errors=True)
+                raise disk_full_error(name, cause, tmp) from None
             logger.error("stage failed:\n%s", traceback.format_exc())
             handler.close()
             failed = self.store.failed_dir(name, key)
@@ -384,7 +423,14 @@ class Engine:
         ctx.log.info("%d chunks of %d %s items: %d reused, %d to compute on %s", len(chunks), len(items),
                      fan.item, state.chunks_reused, len(todo), executor.name)
         self.observer.chunks_started(stage.name, len(chunks), state.chunks_reused)
-        executor.run(todo, lambda meta: self.observer.chunk_done(stage.name))
+        try:
+            executor.run(todo, lambda meta: self.observer.chunk_done(stage.name))
+        except Exception as exc:
+            if disk_full_cause(exc) is not None:  # the executor stopped the other chunks: remove what they left
+                for task in todo:
+                    for left in self.store.tmp_root.glob(f"chunk-{task.stage}-{task.key}-*"):
+                        shutil.rmtree(left, ignore_errors=True)
+            raise
         known: dict[str, str] = {}
         for chunk, ck in zip(chunks, keys):
             src = self.store.chunk_dir(stage.name, ck)

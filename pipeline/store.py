@@ -12,9 +12,12 @@ Layout:
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import os
 import shutil
+import sys
 import tempfile
 import uuid
 from collections.abc import Iterator
@@ -84,6 +87,76 @@ def replace_dir(tmp: Path, final: Path) -> None:
 
 class StoreNotWritable(UserError):
     """A command that must write found the store read-only (or otherwise unwritable)."""
+
+
+DISK_FULL = (errno.ENOSPC, errno.EDQUOT)  # no space left on the device; the user's quota exceeded
+
+
+class DiskFull(UserError):
+    """A stage (or a chunk) could not write its artifact: the filesystem is full. Exit code 2, as for bad input: the
+    environment must change before the run can succeed."""
+
+
+def disk_full_cause(exc: BaseException | None) -> OSError | None:
+    """The OSError with errno ENOSPC or EDQUOT in exc or in what caused it (an exception raised while handling
+    another, or re-raised from a worker process), or None."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, OSError) and exc.errno in DISK_FULL:
+            return exc
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
+def mount_point(path: Path) -> Path:
+    """The mount point of the filesystem that holds path (or would hold it: missing parts are skipped)."""
+    path = Path(os.path.abspath(path))
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    while not os.path.ismount(path) and path != path.parent:
+        path = path.parent
+    return path
+
+
+def disk_full_error(stage: str, cause: OSError, fallback: Path) -> DiskFull:
+    """One message for a full disk: what the stage was writing, which filesystem to free and how much it has now."""
+    path = Path(cause.filename) if cause.filename else fallback
+    mount = mount_point(path)
+    try:
+        st = os.statvfs(mount)
+        room = f" ({_size(st.f_bavail * st.f_frsize)} free of {_size(st.f_blocks * st.f_frsize)} now)"
+    except OSError:
+        room = ""
+    what = "disk quota exceeded" if cause.errno == errno.EDQUOT else "no space left on device"
+    return DiskFull(f"{what} while stage {stage!r} wrote {path}: free space on {mount}{room} and run again; "
+                    "nothing was stored for the stage")
+
+
+def _size(n: int) -> str:
+    for unit in ("bytes", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} bytes"
+
+
+class ArtifactLogHandler(logging.FileHandler):
+    """The log file inside an artifact being written. On a full disk a log line cannot be written either: that
+    is dropped quietly (the stage's own write fails too and says so), never printed as a logging traceback."""
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        if disk_full_cause(sys.exc_info()[1]) is not None:
+            return
+        super().handleError(record)
+
+    def close(self) -> None:
+        try:
+            super().close()
+        except OSError as exc:  # the last lines could not be flushed: the disk is full
+            if disk_full_cause(exc) is None:
+                raise
+            self.stream = None
 
 
 class ArtifactStore:

@@ -433,6 +433,8 @@ def write_face_rig(rig: FaceRig, folder: Path) -> None:
     """The face rig folder a studio hands over: neutral.obj, targets/<name>.obj, landmarks.json, albedo.png."""
     import cv2
 
+    from stages.image_io import write_image
+
     (folder / "targets").mkdir(parents=True, exist_ok=True)
     write_obj(folder / "neutral.obj", rig.vertices, rig.faces, rig.uvs)
     for name, delta in rig.targets.items():
@@ -442,7 +444,7 @@ def write_face_rig(rig: FaceRig, folder: Path) -> None:
         meta["parts"] = rig.parts.tolist()
     (folder / "landmarks.json").write_text(json.dumps(meta))
     if rig.albedo is not None:
-        cv2.imwrite(str(folder / "albedo.png"), cv2.cvtColor(rig.albedo, cv2.COLOR_RGB2BGR))
+        write_image(str(folder / "albedo.png"), cv2.cvtColor(rig.albedo, cv2.COLOR_RGB2BGR))
 
 
 @dataclass

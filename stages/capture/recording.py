@@ -30,6 +30,7 @@ from calibration.boards import parse_board
 from calibration.errors import CalibrationError
 from pipeline.errors import UserError
 from pipeline.yamlfile import load_yaml
+from stages.image_io import write_image
 
 from .session import Session
 
@@ -319,7 +320,7 @@ def _decode_video(path: Path, out_dir: Path, expected: int) -> int:
                     if frame.is_corrupt:
                         damaged.append(number(frame.pts, n))
                     if not damaged:  # once damaged, only decode on, to name every damaged frame
-                        cv2.imwrite(str(out_dir / f"{n:06d}.png"), _to_bgr(frame), PNG_PARAMS)
+                        write_image(str(out_dir / f"{n:06d}.png"), _to_bgr(frame), PNG_PARAMS)
                     n += 1
     except av.error.FFmpegError as exc:  # the container itself breaks off
         raise UserError(f"{path}: the video breaks off after {n} frames ({exc})") from None
@@ -368,7 +369,7 @@ def _copy_frames(path: Path, out_dir: Path) -> int:
         img = cv2.imread(str(src), cv2.IMREAD_COLOR)
         if img is None:
             raise UserError(f"{src}: unreadable image")
-        cv2.imwrite(str(out_dir / f"{i:06d}.png"), img, PNG_PARAMS)
+        write_image(str(out_dir / f"{i:06d}.png"), img, PNG_PARAMS)
     return len(frames)
 
 
@@ -397,7 +398,7 @@ def ingest(recording: ValidatedRecording, out: Path, workers: int = 2,
             if img is None:
                 raise UserError(f"{folder / name}: unreadable board capture")
             (out / "calib" / cam).mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(out / "calib" / cam / name), img, PNG_PARAMS)
+            write_image(str(out / "calib" / cam / name), img, PNG_PARAMS)
         captures[cam] = tuple(names)
     s = recording.session
     scale = {"m": 1.0, "cm": 0.01, "mm": 0.001}[s.units]

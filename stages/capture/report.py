@@ -11,6 +11,7 @@ from calibration.boards import detect, parse_board
 from calibration.poses import transform_points
 from pipeline.context import StageContext
 from stages.ground_truth import GroundTruth, ground_truth
+from stages.image_io import write_image
 
 THUMB_W = 160
 
@@ -120,21 +121,21 @@ def write_report(ctx: StageContext, session: dict) -> None:
     report = ctx.report
     report.dir.mkdir(parents=True, exist_ok=True)
     sheet, picks = contact_sheet(out, session)
-    cv2.imwrite(str(report.dir / "contact_sheet.jpg"), sheet, [cv2.IMWRITE_JPEG_QUALITY, 88])
+    write_image(str(report.dir / "contact_sheet.jpg"), sheet, [cv2.IMWRITE_JPEG_QUALITY, 88])
     report.image("contact_sheet.jpg", report.dir / "contact_sheet.jpg",
                  f"Every camera (rows) at {', '.join(picks)} (columns).")
     gt = ground_truth(out)
     if gt is not None:
         strip = mouth_strip(out, session, gt)
         if strip is not None:
-            cv2.imwrite(str(report.dir / "mouth_labels.png"), strip)
+            write_image(str(report.dir / "mouth_labels.png"), strip)
             report.image("mouth_labels.png", report.dir / "mouth_labels.png",
                          "The mouth at one frame of each viseme and expression (ground-truth labels), frontal camera.")
     else:
         report.text("No ground truth: the per-label mouth strip needs annotated frames and landmarks (see the landmarks stage).")
     sheet, table, rms = board_sheet(out, session, gt)
     if sheet is not None:
-        cv2.imwrite(str(report.dir / "board_captures.jpg"), sheet, [cv2.IMWRITE_JPEG_QUALITY, 88])
+        write_image(str(report.dir / "board_captures.jpg"), sheet, [cv2.IMWRITE_JPEG_QUALITY, 88])
         report.image("board_captures.jpg", report.dir / "board_captures.jpg", "Board captures with the detected corners.")
     report.table(table, title="board captures per camera")
     if rms is not None:

@@ -25,6 +25,7 @@ from calibration.errors import CalibrationError
 from calibration.poses import R_from_axis_angle, T_from_pose6, T_from_R_t, transform_points
 from pipeline.errors import UserError
 from stages.annotation_files import Interval, write_eaf, write_textgrid
+from stages.image_io import write_image
 from stages.labels import LabelTable
 
 from .face_rig import CONTROLS, FaceRig, load_face_rig, procedural_head, write_face_rig
@@ -224,7 +225,7 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
     for n, cam, img in board_captures(spec, cameras, renderer, T_world_board, seed):
         target = out / "calib" / cam.id / f"{n:03d}.png"
         target.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        write_image(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
         tick("board")
     (gt / "board_poses.json").write_text(json.dumps({"board": board.text, "poses": [T.tolist() for T in T_world_board]}))
     session = {"actor": spec.actor, "fps": spec.script.fps, "units": "m", "cameras": [c.id for c in cameras],

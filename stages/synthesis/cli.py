@@ -143,6 +143,8 @@ def _explain(spoken: list, labels: list[str], clip) -> None:
 def write_exports(folder: Path, studio, clip, keys: dict[str, str], request: dict) -> None:
     import cv2
 
+    from stages.image_io import write_image
+
     from .exports import parameter_rows, write_glb, write_parameters
     from .synthesize import paste
 
@@ -156,7 +158,7 @@ def write_exports(folder: Path, studio, clip, keys: dict[str, str], request: dic
     (folder / "textures").mkdir()
     for k, roi_texture in enumerate(clip.frames.roi_textures):
         texture = paste(studio.base_texture, roi_texture, face.roi)
-        cv2.imwrite(str(folder / "textures" / f"{k:06d}.png"),
+        write_image(str(folder / "textures" / f"{k:06d}.png"),
                     cv2.cvtColor((np.clip(texture, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
     (folder / "manifest.json").write_text(json.dumps({
         "request": request, "frames": clip.decoded.frames, "fps": clip.fps,

@@ -30,7 +30,9 @@ def write_texture(path: Path, texture: np.ndarray, fmt: str) -> Path:
     else:
         import cv2
 
-        cv2.imwrite(str(path), cv2.cvtColor((np.clip(texture, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
+        from stages.image_io import write_image
+
+        write_image(str(path), cv2.cvtColor((np.clip(texture, 0, 1) * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
     return path
 
 
