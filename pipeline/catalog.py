@@ -289,15 +289,13 @@ class Catalog:
         self.db.execute("INSERT OR REPLACE INTO run_stages VALUES (?,?,?,?,?,?,?,?)",
                         (run_id, stage, key, state, seconds, message, chunks_computed, chunks_reused))
 
-    def record_stop(self, run_id: int, stage: str, key: str | None, error: str, blocked: list[str]) -> None:
-        """A run that a UserError stopped at `stage`: the stage is recorded as failed with "bad input: <error>", the
-        stages that depend on it as blocked naming it, and the run's history line is written again with them."""
-        message = BAD_INPUT + error
+    def record_stop(self, run_id: int, stage: str, key: str | None, message: str, blocked: list[str]) -> None:
+        """A run stopped at `stage` (bad input, a full disk): the stage is recorded as failed with the message, the
+        stages that depend on it as blocked naming it (end_run then writes the run's history line with them)."""
         with self.transaction():
             self.record_stage(run_id, stage, key, RunState.FAILED, 0.0, message)
             for name in blocked:
                 self.record_stage(run_id, name, None, RunState.BLOCKED, 0.0, f"not run: {stage} failed ({message})")
-        self._append_history(self._run_record(run_id))
 
     def record_checks(self, run_id: int, stage: str, key: str, results: list[dict[str, Any]]) -> None:
         with self.transaction():

@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from . import __version__
-from .catalog import Catalog
+from .catalog import BAD_INPUT, Catalog
 from .checks import evaluate
 from .context import ChunkResult, InputArtifact, Item, Progress, StageContext
 from .dag import Stage
@@ -223,10 +223,9 @@ class Engine:
                         # site say it
                         downstream = self.dag.dependents(name)
                         blocked = [n for n in wanted[index + 1:] if n in downstream]
-                        if isinstance(exc, DiskFull):
-                            self._record_disk_full(run_id, name, self._key_of(name, states), str(exc), blocked)
-                        else:
-                            self.catalog.record_stop(run_id, name, self._key_of(name, states), str(exc), blocked)
+                        # a full disk is not bad input: its message stands alone, without the "bad input: " mark
+                        message = str(exc) if isinstance(exc, DiskFull) else BAD_INPUT + str(exc)
+                        self.catalog.record_stop(run_id, name, self._key_of(name, states), message, blocked)
                         raise
                     states[name] = state
                     self.catalog.record_stage(run_id, name, state.key, state.state, state.seconds, state.message,
@@ -241,14 +240,6 @@ class Engine:
                 self.catalog.flush_stats()
                 self.catalog.end_run(run_id, status)
         return run_id, [states[n] for n in wanted if n in states]
-
-    def _record_disk_full(self, run_id: int, stage: str, key: str | None, message: str, blocked: list[str]) -> None:
-        """A run that a full disk stopped at `stage`: the stage failed with the message (not "bad input"), its
-        dependents blocked naming it; end_run writes the run's history line."""
-        with self.catalog.transaction():
-            self.catalog.record_stage(run_id, stage, key, RunState.FAILED, 0.0, message)
-            for name in blocked:
-                self.catalog.record_stage(run_id, name, None, RunState.BLOCKED, 0.0, f"not run: {stage} failed ({message})")
 
     def _key_of(self, name: str, states: dict[str, StageState]) -> str | None:
         """The stage's key from its inputs' states, or None where an input did not finish or the key itself fails."""
