@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import yaml
 from conftest import REPO, facestudio
 
 DATA = REPO / "tests" / "data" / "annotations"
@@ -307,6 +308,17 @@ def _status(spec: Path, store: Path) -> dict:
     return {k: v["state"] for k, v in out["stages"].items()}
 
 
+def _lighten(spec: Path) -> None:
+    """Lighter trainers and a smaller texture for a test of what reruns, not of what the stages reach (halves its run)."""
+    doc = yaml.safe_load(spec.read_text())
+    params = doc["params"]
+    params["landmark_predictor"]["trainer"] = {"cascade_depth": 4, "num_trees_per_cascade_level": 40, "oversampling_amount": 5}
+    params["texture"] = {"size": 64, "eval_frames": 0, "sweeps": 1}
+    params["vae"]["epochs"] = 3
+    params["animation"] = {"epochs": 20, "ablation": False}
+    spec.write_text(yaml.safe_dump(doc, sort_keys=False))
+
+
 def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     """An exported recording run once, every stage; an annotation fix reruns annotations, animation and preview
     (and nothing when the fix changes no label); a landmark fix reruns landmark_predictor, landmarks and track."""
@@ -315,6 +327,7 @@ def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     rec = tmp_path / "recording"
     facestudio("export-recording", "--dataset", "datasets/tiny.yaml", "--store", str(tiny.store), "--out", str(rec))
     spec, store = rec / "dataset.yaml", tmp_path / "store"
+    _lighten(spec)
 
     def run(until: str | None = None) -> dict:
         return json.loads(facestudio("run", "--dataset", str(spec), "--store", str(store), *(["--until", until] if until else []),
