@@ -1,8 +1,11 @@
 """Executors run the chunks of a fan-out stage: inline, in a local process pool, or on Dask distributed.
 
 Every executor calls the same `execute_chunk`, which writes a chunk into the store's tmp folder and
-publishes it by rename, so results are identical whichever runs them. Dask workers must see the store
-(a shared filesystem when the cluster spans machines).
+publishes it by rename, so results are identical whichever runs them: a chunk computes with
+CHUNK_BLAS_THREADS threads in BLAS and OpenMP whatever the process it runs in (a Dask worker's nanny sets
+OMP_NUM_THREADS=1, the local pool's workers start with one thread a core, and a sum split over more
+threads changes the last bits: track's chunks differed at 1e-15). Dask workers must see the store (a
+shared filesystem when the cluster spans machines).
 """
 
 from __future__ import annotations
@@ -20,10 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from threadpoolctl import threadpool_limits
+
 from .context import InputArtifact, Item, Progress, StageContext
 from .dag import ensure_pythonpath
 from .sources import SourceSet
 from .store import CHUNK_META, LOG, ArtifactLogHandler, disk_full_cause, hash_tree
+
+CHUNK_BLAS_THREADS = 1  # part of the chunk and fan-out stage keys (pipeline.keys): other counts give other bits
 
 
 @dataclass(frozen=True)
@@ -77,7 +84,11 @@ def execute_chunk(task: ChunkTask) -> dict[str, Any]:
             sources={n: SourceSet(n, Path(r) if r else None, f) for n, (r, f) in task.sources.items()},
             out_dir=tmp, log=log, progress=Progress(), items=[Item(i, d) for i, d in task.items])
         started = time.perf_counter()
-        fn(ctx, ctx.items)
+        import numpy  # noqa: F401  (threadpoolctl limits the BLAS libraries loaded when it is entered, and the
+        import scipy.linalg  # noqa: F401  stages import numpy and scipy, each with its own OpenBLAS, in run_chunk)
+
+        with threadpool_limits(limits=CHUNK_BLAS_THREADS):
+            fn(ctx, ctx.items)
         seconds = time.perf_counter() - started
         meta = {"key": task.key, "items": [list(i) for i in task.items], "metrics": ctx.metrics,
                 "seconds": seconds, "files": {}}

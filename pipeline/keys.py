@@ -7,6 +7,7 @@ from typing import Any
 
 from . import __version__
 from .dag import Stage
+from .executors import CHUNK_BLAS_THREADS
 from .hashing import digest_parts, file_sha256, key_of
 from .imports import import_closure, package_data_files
 
@@ -42,7 +43,7 @@ def stage_key(stage: Stage, code: str, params: Mapping[str, Any], input_digests:
         "inputs": dict(input_digests),
         "sources": dict(source_digests),
         "source_use": {n: u.model_dump() for n, u in stage.spec.sources.items()},
-        "fan_out": stage.spec.fan_out.model_dump() if stage.spec.fan_out else None,
+        "fan_out": {**stage.spec.fan_out.model_dump(), "blas_threads": CHUNK_BLAS_THREADS} if stage.spec.fan_out else None,
     })
 
 
@@ -56,4 +57,5 @@ def chunk_key(stage: Stage, code: str, params: Mapping[str, Any], fixed_inputs: 
         "fixed_inputs": dict(fixed_inputs),
         "sources": dict(source_digests),
         "items": [list(i) for i in items],
+        "blas_threads": CHUNK_BLAS_THREADS,
     })

@@ -93,16 +93,18 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
         summary = {"frames": int(track.tracked.sum()), "energy": result.selection.energy,
                    "seam_err_before": result.seam_err_before,
                    "seam_err": result.seam_err, "unfilled_frac": result.unfilled_frac, "truncated": result.selection.truncated,
-                   "unseen": result.selection.unseen, "triangles": result.triangles, "seconds": result.seconds,
+                   "unseen": result.selection.unseen, "triangles": result.triangles,
                    "heldout": None if heldout is None else session.cameras[heldout], "evaluation": result.evaluation,
                    "eye_brightness": [None if not np.isfinite(v) else float(v) for v in result.eye_brightness],
-                   "eye_closure": closure, "wall_seconds": time.perf_counter() - started,
-                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+                   "eye_closure": closure}
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
         for method, (rendered, real, mask) in result.heldout_views.items():
             np.savez_compressed(out / f"heldout_{method}.npz", rendered=rendered.astype(np.float16),
                                 real=real.astype(np.float16), mask=mask)
-        ctx.metrics.update({"seconds": summary["wall_seconds"], "frames": summary["frames"]})
+        # timings and memory go to the chunk's metadata, not into summary.json: content is the same on every run
+        ctx.metrics.update({"seconds": time.perf_counter() - started, "frames": summary["frames"],
+                            "phase_seconds": result.seconds,
+                            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
 
 
 def run(ctx: StageContext) -> None:
@@ -132,7 +134,9 @@ def run(ctx: StageContext) -> None:
                 shutil.copy2(f, target / f.name)
         (ctx.out_dir / "labels").mkdir(exist_ok=True)
         shutil.copy2(source / "labels.npz", ctx.out_dir / "labels" / f"{take}.npz")
-        summaries[take] = json.loads((source / "summary.json").read_text())
+        m = chunk.metrics
+        summaries[take] = {**json.loads((source / "summary.json").read_text()), "seconds": m["phase_seconds"],
+                           "wall_seconds": m["seconds"], "peak_rss_mb": m["peak_rss_mb"]}
     heldout = next((s["heldout"] for s in summaries.values() if s["heldout"]), None)
     write_index(ctx.out_dir, p.size, p.format, list(session.cameras), heldout, {t: s["frames"] for t, s in summaries.items()})
     ctx.metrics.update(stage_metrics(summaries))
