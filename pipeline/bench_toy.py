@@ -29,3 +29,14 @@ def merge(ctx: StageContext) -> None:
 def passthrough(ctx: StageContext) -> None:
     (previous,) = ctx.inputs.values()
     (ctx.out_dir / "count.txt").write_text(previous.file("count.txt").read_text())
+
+
+def generate_frames(ctx: StageContext) -> None:
+    """Source stage of the scale benchmark: `cameras` x `frames` small item files of one take, as a capture
+    artifact's frames; named frame first, so that a chunk holds whole frames (every camera of each)."""
+    cameras, frames = int(ctx.params["cameras"]), int(ctx.params["frames"])
+    take = ctx.out_dir / "items" / "take01"
+    take.mkdir(parents=True)
+    for frame in range(frames):
+        for cam in range(cameras):
+            (take / f"{frame:06d}-cam{cam:02d}.txt").write_text(f"{cam} {frame}\n")

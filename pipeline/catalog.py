@@ -186,7 +186,7 @@ class Catalog:
         self.history_path = path.parent / HISTORY
         self.writable = False
         self.current_run: int | None = None  # the run this process began, if any
-        self._stats: dict[str, tuple[int, int, str]] | None = None
+        self._stats: dict[str, dict[str, tuple[int, int, str]]] = {}  # folder -> name -> (size, mtime_ns, digest)
         self._pending_stats: list[tuple[str, int, int, str]] = []
         self.db = self._open_read_only()
 
@@ -248,15 +248,28 @@ class Catalog:
 
     # --- stat cache for source digests (a DigestCache) ---
     def lookup(self, path: str, size: int, mtime_ns: int) -> str | None:
-        if self._stats is None:
-            self._stats = {r[0]: (r[1], r[2], r[3]) for r in self.db.execute("SELECT path, size, mtime_ns, digest FROM filestat")}
-        hit = self._stats.get(path)
+        folder, _, name = path.rpartition("/")
+        hit = self._folder_stats(folder).get(name)
         return hit[2] if hit and hit[0] == size and hit[1] == mtime_ns else None
+
+    def _folder_stats(self, folder: str) -> dict[str, tuple[int, int, str]]:
+        """The remembered files directly in one folder, read with one range query on the primary key when first
+        asked for: the table holds every artifact file the store verified (300k at the paper's scale), and a no-op
+        run asks for a handful of source files."""
+        known = self._stats.get(folder)
+        if known is None:
+            prefix = folder + "/"
+            rows = self.db.execute("SELECT path, size, mtime_ns, digest FROM filestat WHERE path >= ? AND path < ?",
+                                   (prefix, folder + "0"))  # "0" follows "/": every path under the folder
+            known = {r[0][len(prefix):]: (r[1], r[2], r[3]) for r in rows if "/" not in r[0][len(prefix):]}
+            self._stats[folder] = known
+        return known
 
     def remember(self, path: str, size: int, mtime_ns: int, digest: str) -> None:
         self._pending_stats.append((path, size, mtime_ns, digest))
-        if self._stats is not None:
-            self._stats[path] = (size, mtime_ns, digest)
+        folder, _, name = path.rpartition("/")
+        if folder in self._stats:
+            self._stats[folder][name] = (size, mtime_ns, digest)
 
     def flush_stats(self) -> None:
         """Save the digests learnt since the last flush; a read-only catalog keeps them in memory only."""

@@ -1,7 +1,13 @@
-"""The engine's benchmarks on a 10-stage toy DAG with one 1,000-chunk fan-out stage.
+"""The engine's benchmarks on a 10-stage toy DAG: one with a 1,000-chunk fan-out stage, and the paper's scale.
 
-Knob (environment): FACESTUDIO_BENCH_CHUNKS, the fan-out stage's chunk count (default 1000, at least 8: the
-touched source is number 7; the smoke test in tests/test_bench.py runs 100).
+`engine` measures the overhead per chunk, a no-op rerun and the rerun after one touched source. `engine.scale`
+measures status and a no-op rerun on a store whose source artifact holds N camera-frames (32 cameras, like the
+paper's studio) and whose fan-out stage takes them as N items in chunks of 16 frames x 32 cameras: the paper's
+recording is 32 x 9,200 = 294,400 camera-frames.
+
+Knobs (environment): FACESTUDIO_BENCH_CHUNKS, the fan-out stage's chunk count (default 1000, at least 8: the
+touched source is number 7; the smoke test in tests/test_bench.py runs 100); FACESTUDIO_BENCH_SCALE, the item
+counts of `engine.scale`, multiples of 32 (default 1024,10240,102400,307200).
 """
 
 from __future__ import annotations
@@ -25,6 +31,9 @@ from .store import ArtifactStore
 
 CHUNKS = 1000
 CHAIN = 8
+SCALE_ITEMS = (1024, 10_240, 102_400, 307_200)  # 1k to 300k in whole frames of 32 cameras
+SCALE_CAMERAS = 32
+SCALE_CHUNK = 16 * SCALE_CAMERAS
 
 
 def bench_chunks() -> int:
@@ -33,6 +42,39 @@ def bench_chunks() -> int:
     if chunks < 8:
         raise ValueError(f"FACESTUDIO_BENCH_CHUNKS={chunks}: at least 8 (the touched source is number 7)")
     return chunks
+
+
+def scale_items() -> list[int]:
+    """The item counts of `engine.scale`: FACESTUDIO_BENCH_SCALE (comma-separated), default SCALE_ITEMS."""
+    raw = os.environ.get("FACESTUDIO_BENCH_SCALE")
+    counts = [int(v) for v in raw.split(",")] if raw else list(SCALE_ITEMS)
+    if any(c < SCALE_CAMERAS or c % SCALE_CAMERAS for c in counts):
+        raise ValueError(f"FACESTUDIO_BENCH_SCALE={raw}: whole frames of {SCALE_CAMERAS} cameras (multiples of it)")
+    return counts
+
+
+def _chain(stages: dict, previous: str) -> dict:
+    for i in range(CHAIN):
+        stages[f"step{i}"] = {"run": "pipeline.bench_toy:passthrough", "inputs": [previous]}
+        previous = f"step{i}"
+    return stages
+
+
+def write_scale_project(root: Path, items: int) -> Path:
+    """A dataset spec + dag.yaml of 10 stages: generate_frames (items camera-frames) -> fan -> 8 passthroughs."""
+    recording = root / "recording"
+    recording.mkdir(parents=True)
+    (recording / "session.txt").write_text(f"{items} camera-frames\n")
+    stages = {
+        "generate": {"run": "pipeline.bench_toy:generate_frames", "sources": ["recording"],
+                     "params": {"cameras": SCALE_CAMERAS, "frames": items // SCALE_CAMERAS}},
+        "fan": {"run": "pipeline.bench_toy:merge", "inputs": ["generate"],
+                "fan_out": {"item": "camera-frame", "chunk_size": SCALE_CHUNK}},
+    }
+    (root / "dag.yaml").write_text(yaml.safe_dump({"stages": _chain(stages, "fan")}, sort_keys=False))
+    spec = root / "scale.yaml"
+    spec.write_text(yaml.safe_dump({"name": "bench-scale", "dag": "dag.yaml", "sources": {"recording": "recording"}}))
+    return spec
 
 
 def write_toy_project(root: Path, chunks: int = CHUNKS) -> Path:
@@ -45,11 +87,7 @@ def write_toy_project(root: Path, chunks: int = CHUNKS) -> Path:
         "generate": {"run": "pipeline.bench_toy:generate", "sources": ["numbers"]},
         "fan": {"run": "pipeline.bench_toy:merge", "inputs": ["generate"], "fan_out": {"item": "number", "chunk_size": 1}},
     }
-    previous = "fan"
-    for i in range(CHAIN):
-        stages[f"step{i}"] = {"run": "pipeline.bench_toy:passthrough", "inputs": [previous]}
-        previous = f"step{i}"
-    (root / "dag.yaml").write_text(yaml.safe_dump({"stages": stages}, sort_keys=False))
+    (root / "dag.yaml").write_text(yaml.safe_dump({"stages": _chain(stages, "fan")}, sort_keys=False))
     spec = root / "toy.yaml"
     spec.write_text(yaml.safe_dump({"name": "bench-toy", "dag": "dag.yaml", "sources": {"numbers": "numbers"}}))
     return spec
@@ -109,4 +147,53 @@ def engine_benchmarks() -> list[Result]:
         results.append({"name": "engine.touch_one_source_rerun_s", "value": touched["wall"], "unit": "s",
                         "details": {"chunks_computed": fan.chunks_computed, "chunks_reused": fan.chunks_reused,
                                     "reran": reran}})
+    return results
+
+
+def _plan_seconds(spec: Path, store: Path) -> float:
+    with Engine(load_dataset(spec), ArtifactStore(store)) as engine:
+        t0 = time.perf_counter()
+        plan = engine.plan()
+        wall = time.perf_counter() - t0
+    assert all(s.state == RunState.CACHED for s in plan), [(s.stage, s.state) for s in plan]
+    return wall
+
+
+def _cli_seconds(*argv: str) -> float:
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "pipeline.cli", *argv], check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+@benchmark("engine.scale")
+def engine_scale_benchmarks() -> list[Result]:
+    """Status and a no-op rerun from 1k to 300k items; the per-item slope between the two largest counts."""
+    results: list[Result] = []
+    rows = []
+    for items in scale_items():
+        with tempfile.TemporaryDirectory(prefix="fs-bench-scale-") as tmp:
+            root = Path(tmp)
+            spec, store = write_scale_project(root / "project", items), root / "store"
+            first = _run(spec, store, 1)
+            assert first["states"]["fan"].chunks_computed == -(-items // SCALE_CHUNK), first["states"]["fan"]
+            noop = statistics.median(_run(spec, store, 1)["wall"] for _ in range(3))
+            status = statistics.median(_plan_seconds(spec, store) for _ in range(3))
+            args = ("--dataset", str(spec), "--store", str(store), "--json")
+            cli_noop = statistics.median(_cli_seconds("run", *args) for _ in range(3))
+            cli_status = statistics.median(_cli_seconds("status", *args) for _ in range(3))
+            assert all(s.state == RunState.CACHED for s in _run(spec, store, 1)["states"].values())
+        row = {"items": items, "first_run_s": first["wall"], "noop_rerun_s": noop, "status_s": status,
+               "noop_rerun_cli_s": cli_noop, "status_cli_s": cli_status}
+        rows.append(row)
+        for name in ("noop_rerun_s", "status_s", "noop_rerun_cli_s", "status_cli_s"):
+            results.append({"name": f"engine.scale.{name}.items{items}", "value": row[name], "unit": "s",
+                            **({"target": "< 1"} if name == "noop_rerun_s" and items >= 294_400 else {}),
+                            "details": {"items": items, "chunks": -(-items // SCALE_CHUNK),
+                                        "first_run_s": first["wall"]}})
+    if len(rows) >= 2:
+        a, b = rows[-2], rows[-1]
+        for name in ("noop_rerun_s", "status_s"):
+            slope = (b[name] - a[name]) / (b["items"] - a["items"]) * 1e6
+            results.append({"name": f"engine.scale.{name}_per_item_us", "value": slope, "unit": "us/item",
+                            "details": {"between": [a["items"], b["items"]], "rows": rows}})
     return results

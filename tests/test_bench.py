@@ -21,6 +21,7 @@ from conftest import REPO, TinyRun
 SMOKE_ENV = {
     "FACESTUDIO_BENCH_PRESET": "tiny",
     "FACESTUDIO_BENCH_CHUNKS": "100",                      # engine: a 100-chunk fan-out stage (default 1000)
+    "FACESTUDIO_BENCH_SCALE": "64,1024",                   # engine.scale: 2 and 32 frames of 32 cameras (to 307,200)
     "FACESTUDIO_BENCH_CAPTURE_WORDS": "1",                 # capture: one word, no expression take, 4 board captures
     "FACESTUDIO_BENCH_CAPTURE_EXPRESSIONS": "",
     "FACESTUDIO_BENCH_CAPTURE_BOARDS": "4",
@@ -34,7 +35,7 @@ SMOKE_ENV = {
     "FACESTUDIO_BENCH_VAE_PAPER_BATCH": "1",
 }
 # The benchmarks whose result names end in (or carry) the preset.
-PRESET_NAMED = {"capture", "annotations", "calibrate", "landmarks", "track", "animation"}
+PRESET_NAMED = {"capture", "capture.storage", "annotations", "calibrate", "landmarks", "track", "animation"}
 
 
 def registered_benchmarks() -> list[str]:
@@ -70,8 +71,8 @@ def manifest(run: TinyRun, stage: str) -> dict:
 
 def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     expected = registered_benchmarks()
-    assert {"engine", "capture", "annotations", "calibrate", "landmarks", "track", "texture_expansion",
-            "animation"} <= set(expected), expected
+    assert {"engine", "engine.scale", "capture", "capture.storage", "annotations", "calibrate", "landmarks", "track",
+            "texture_expansion", "animation"} <= set(expected), expected
     landmarks_metrics = manifest(tiny_copy, "landmarks")["metrics"]
     report, proc = run_bench(tiny_copy.store, tmp_path / "bench.json")
     assert "facestudio bench" in proc.stdout  # the table, after the JSON was written
@@ -113,12 +114,24 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
 
     # Sanity relations (none on wall-clock time).
     for r in results:
-        if r["unit"] in ("fps", "steps/s", "frames/s", "camera-frames/s", "s", "ms", "MiB"):
+        if r["unit"] in ("fps", "steps/s", "frames/s", "camera-frames/s", "s", "ms", "MiB", "B/camera-frame"):
             assert r["value"] > 0, r  # a rate, a time or a size
     # engine: the knob's 100 chunks; touching one source file reruns exactly one chunk of them.
     assert details["engine.chunk_overhead_ms.workers1"]["chunks"] == 100
     touched = details["engine.touch_one_source_rerun_s"]
     assert (touched["chunks_computed"], touched["chunks_reused"]) == (1, 99), touched
+    # engine.scale: the knob's two sizes, each a no-op; chunks of 16 frames, the slope taken between the two.
+    for items in (64, 1024):
+        scale = details[f"engine.scale.noop_rerun_s.items{items}"]
+        assert (scale["items"], scale["chunks"]) == (items, -(-items // 512)), scale
+    assert details["engine.scale.noop_rerun_s_per_item_us"]["between"] == [64, 1024]
+    # capture.storage: the tiny store's capture artifact, by folder, each of the recording's files kept once.
+    storage = details["capture.bytes_per_camera_frame.tiny"]
+    assert storage["camera_frames"] == manifest(tiny_copy, "capture")["metrics"]["camera_frames"] == 570, storage
+    assert sum(storage["bytes_by_folder"].values()) == storage["bytes"], storage
+    assert value["capture.bytes_per_camera_frame.tiny"] == storage["bytes"] / 570
+    assert {"frames", "calib", "recording/takes"} <= set(storage["bytes_by_folder"]), storage
+    assert not {"recording/calib", "recording/rig", "recording/ground_truth"} & set(storage["bytes_by_folder"]), storage
     # capture: 6 cameras, one take, 4 board captures; every rendered frame decoded.
     render = details["capture.render_camera_frames_per_s.tiny"]
     assert (render["cameras"], render["takes"], render["board_captures"]) == (6, 1, 4), render
