@@ -309,13 +309,16 @@ def _status(spec: Path, store: Path) -> dict:
 
 
 def _lighten(spec: Path) -> None:
-    """Lighter trainers and a smaller texture for a test of what reruns, not of what the stages reach (halves its run)."""
+    """Lighter trainers, landmarks-only tracking, a smaller texture and viewer: a test of what reruns, not of what the
+    stages reach (the first run takes half the time)."""
     doc = yaml.safe_load(spec.read_text())
     params = doc["params"]
     params["landmark_predictor"]["trainer"] = {"cascade_depth": 4, "num_trees_per_cascade_level": 40, "oversampling_amount": 5}
     params["texture"] = {"size": 64, "eval_frames": 0, "sweeps": 1}
     params["vae"]["epochs"] = 3
+    params["track"] = {"objective": "landmarks"}
     params["animation"] = {"epochs": 20, "ablation": False}
+    params["preview"]["viewer_frames"] = 10
     spec.write_text(yaml.safe_dump(doc, sort_keys=False))
 
 

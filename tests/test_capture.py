@@ -119,10 +119,19 @@ def test_export_recording_ingests_as_a_real_recording(tiny, tmp_path):
     assert spec["sources"] == {"recording": ".", "rig": "rig"} and spec["params"]["capture"]["mode"] == "recording"
     assert (out / "session.yaml").exists() and list((out / "takes").glob("*/*.mp4"))
     assert list((out / "annotations").glob("*.eaf")) and list((out / "annotations").glob("*.TextGrid"))
+    # the artifact keeps each file once: recording/ only what no other folder of it holds; export puts the rest back
+    synthetic = tiny.artifact("capture")
+    assert sorted(p.name for p in (synthetic / "recording").iterdir()) == ["session.yaml", "takes"]
+    exported = {str(p.relative_to(out)): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    exported.pop("dataset.yaml")
+    held = {str(p.relative_to(synthetic / "recording")): p for p in (synthetic / "recording").rglob("*") if p.is_file()}
+    held |= {str(p.relative_to(synthetic)): p for sub in ("calib", "rig", "annotations", "landmarks", "ground_truth")
+             for p in (synthetic / sub).rglob("*") if p.is_file()}
+    assert set(exported) == set(held) and all(exported[k] == held[k].read_bytes() for k in held)
+    assert {"calib", "rig", "landmarks", "ground_truth"} <= {k.split("/")[0] for k in exported}
     summary = json.loads(facestudio("run", "--dataset", str(out / "dataset.yaml"), "--store", str(tmp_path / "s"),
                                     "--until", "capture", "--json").stdout)
     ingested = tmp_path / "s" / "capture" / summary["stages"]["capture"]["key"]
-    synthetic = tiny.artifact("capture")
     files = lambda art: {k: v for k, v in json.loads((art / "manifest.json").read_text())["files"].items()  # noqa: E731
                          if k.startswith(("frames/", "calib/"))}
     assert files(ingested) == files(synthetic)

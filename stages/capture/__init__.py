@@ -4,7 +4,9 @@ Artifact:
     session.json                      fps, cameras, resolution, board, takes with frame counts
     frames/<take>/<camera>/<n>.png    the frame store (decoded once)
     calib/<camera>/<n>.png            board captures
-    recording/                        synthetic only: the studio layout that was ingested (export-recording copies it)
+    recording/                        synthetic only: session.yaml and takes/*.mp4 as the studio delivered them; the
+                                      rest of its layout is not kept twice (export-recording puts it back from the
+                                      folders above and below)
     rig/, annotations/, landmarks/    synthetic only: the actor rig, the annotators' files, the landmark clicks (ground truth)
     ground_truth/                     synthetic (or an exported synthetic recording) only; read via stages.ground_truth
 """
@@ -43,9 +45,6 @@ def run(ctx: StageContext) -> None:
                                    rig_folder=rig_source.root if rig_source is not None else None)
         render_seconds = time.perf_counter() - started
         ctx.metrics["render_camera_frames_per_s"] = summary["camera_frames"] / render_seconds
-        for sub in ("rig", "annotations", "ground_truth"):
-            if (root / sub).is_dir():
-                shutil.copytree(root / sub, ctx.out_dir / sub)
     else:
         source = ctx.sources["recording"]
         if source.root is None:
@@ -64,8 +63,7 @@ def run(ctx: StageContext) -> None:
         from .synthetic import write_landmark_clicks
 
         ctx.metrics["landmark_clicks"] = write_landmark_clicks(root, ctx.out_dir / "frames", spec.landmark_clicks_fraction)
-        if (root / "landmarks").is_dir():
-            shutil.copytree(root / "landmarks", ctx.out_dir / "landmarks")
+        _keep_once(root, ctx.out_dir)
     frames = sum(session["takes"].values())
     ctx.metrics.update({"cameras": len(session["cameras"]), "takes": len(session["takes"]), "frames": frames,
                         "camera_frames": frames * len(session["cameras"]),
@@ -73,6 +71,22 @@ def run(ctx: StageContext) -> None:
                         "board_captures": max((len(v) for v in session["board_captures"].values()), default=0)})
     ctx.log.info("ingested %d takes, %d frames x %d cameras", len(session["takes"]), frames, len(session["cameras"]))
     write_report(ctx, session)
+
+
+# What export-recording puts back beside recording/'s session.yaml and takes/: folders of the artifact that hold the
+# same files (calib/ the same pixels, re-encoded at ingest). The demo kept 502 MB of board captures twice.
+RECORDING_FOLDERS = ("calib", "rig", "annotations", "landmarks", "ground_truth")
+
+
+def _keep_once(root: Path, out: Path) -> None:
+    """Move the rendered recording's folders into the artifact, or drop them where ingest already wrote them."""
+    for sub in RECORDING_FOLDERS:
+        if not (root / sub).is_dir():
+            continue
+        if (out / sub).exists():
+            shutil.rmtree(root / sub)
+        else:
+            (root / sub).rename(out / sub)
 
 
 def _update(progress, done: int, total: int) -> None:

@@ -18,7 +18,7 @@ def export_recording(args: argparse.Namespace) -> int:
     from pipeline.spec import load_dataset
     from pipeline.store import ArtifactStore
 
-    from . import recording_path
+    from . import RECORDING_FOLDERS, recording_path
 
     dataset = load_dataset(Path(args.dataset))
     with Engine(dataset, ArtifactStore(Path(args.store))) as engine:
@@ -30,6 +30,9 @@ def export_recording(args: argparse.Namespace) -> int:
     if out.exists() and any(out.iterdir()):
         raise UserError(f"{out}: exists and is not empty")
     shutil.copytree(source, out, dirs_exist_ok=True)
+    for sub in RECORDING_FOLDERS:  # the artifact keeps them once, beside recording/
+        if (source.parent / sub).is_dir():
+            shutil.copytree(source.parent / sub, out / sub)
     spec = {"name": f"{dataset.name}-recording",
             "description": f"the synthetic recording of {dataset.name}, exported in the studio layout",
             "dag": os.path.relpath(dataset.dag.path, out.resolve()),
