@@ -29,7 +29,7 @@ from typing import Any, TypeVar
 
 from .errors import UserError
 from .states import PRODUCED, RunState, RunStatus
-from .store import HISTORY
+from .store import HISTORY, DiskFull, disk_full_message
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -60,7 +60,7 @@ REBUILD_COMMAND = "facestudio rebuild-catalog --store {root}"
 BAD_INPUT = "bad input: "  # how a stage that stopped its run with a UserError begins its message
 
 # SQLite's primary result codes (the low byte of an extended code)
-_CORRUPT, _NOTADB = 11, 26
+_CORRUPT, _NOTADB, _FULL = 11, 26, 13
 _CANNOT_WRITE = {3, 8, 10, 13, 14}  # PERM, READONLY, IOERR, FULL, CANTOPEN
 
 
@@ -163,6 +163,9 @@ def _guarded(fn: F) -> F:
             code = (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
             if code in (_CORRUPT, _NOTADB):
                 raise CatalogCorrupt(self.path, f"SQLite: {exc}") from None
+            if code == _FULL:  # SQLite's own ENOSPC: its journal, WAL or the file itself could not grow
+                raise DiskFull(disk_full_message(f"writing the catalog {self.path}", self.path)
+                               + "; the run's last steps may be missing from the catalog") from None
             if code in _CANNOT_WRITE and self.writable:
                 raise CatalogNotWritable(f"cannot write the catalog {self.path}: {exc}") from None
             raise
@@ -227,6 +230,9 @@ class Catalog:
             code = (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
             if code in (_CORRUPT, _NOTADB):
                 raise CatalogCorrupt(self.path, f"SQLite: {exc}") from None
+            if code == _FULL:  # SQLite's own ENOSPC: its journal, WAL or the file itself could not grow
+                raise DiskFull(disk_full_message(f"writing the catalog {self.path}", self.path)
+                               + "; the run's last steps may be missing from the catalog") from None
             if code in _CANNOT_WRITE:
                 raise CatalogNotWritable(f"cannot write the catalog {self.path}: {exc}") from None
             raise

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import socket
@@ -13,6 +14,7 @@ from typing import Any
 import psutil
 
 from .errors import StaleLock, StoreLocked, UserError
+from .store import DISK_FULL, DiskFull, disk_full_message
 
 
 def _describe(owner: dict[str, Any]) -> str:
@@ -59,8 +61,15 @@ class StoreLock:
                 raise StaleLock(f"store {self.store_root} has a stale lock: its owner, {_describe(current)}, no longer runs. "
                                 f"Clear it with: facestudio unlock --store {self.store_root}") from None
             raise StoreLocked(f"store {self.store_root} is locked by {_describe(current)}") from None
-        with os.fdopen(fd, "w") as f:
-            json.dump(owner, f)
+        try:
+            with os.fdopen(fd, "w") as f:
+                json.dump(owner, f)
+        except OSError as exc:
+            self.path.unlink(missing_ok=True)  # an empty lock would stop every later run as "unreadable"
+            if exc.errno not in DISK_FULL:
+                raise
+            raise DiskFull(disk_full_message(f"taking the store's lock {self.path}", self.path,
+                                             exc.errno == errno.EDQUOT)) from None
         self.held = True
 
     def release(self) -> None:

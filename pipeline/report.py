@@ -17,7 +17,6 @@ from typing import Any
 
 from jinja2 import Environment, FileSystemLoader, select_autoescape
 
-from .catalog import BAD_INPUT
 from .runner import Engine, StageState
 from .states import DONE, PRODUCED, RunState, RunStatus
 from .store import LOG, REPORT_DIR
@@ -123,8 +122,11 @@ def build_site(engine: Engine, out: Path) -> Path:
     runs = engine.catalog.runs(limit=HISTORY_RUNS)
     last = runs[0] if runs else None
     last_states = {r["stage"]: r for r in engine.catalog.run_stages(last["id"])} if last else {}
-    stopped_at = next((r for r in last_states.values() if r["state"] == RunState.FAILED
-                       and (r["message"] or "").startswith(BAD_INPUT)), None) if last else None
+    # a run that ended in error stopped at the stage recorded failed last (catalog.record_stop): bad input or a full
+    # disk; a stage that failed on its own does not stop the run
+    stopped = [r for r in last_states.values() if r["state"] == RunState.FAILED] \
+        if last and last["status"] == RunStatus.ERROR else []
+    stopped_at = stopped[-1] if stopped else None
     common = {"dataset": engine.dataset.name, "state_colours": STATE_COLOURS}
 
     stages = []

@@ -122,15 +122,20 @@ def mount_point(path: Path) -> Path:
 def disk_full_error(stage: str, cause: OSError, fallback: Path) -> DiskFull:
     """One message for a full disk: what the stage was writing, which filesystem to free and how much it has now."""
     path = Path(cause.filename) if cause.filename else fallback
+    return DiskFull(disk_full_message(f"stage {stage!r} wrote {path}", path, cause.errno == errno.EDQUOT)
+                    + "; nothing was stored for the stage")
+
+
+def disk_full_message(doing: str, path: Path, quota: bool = False) -> str:
+    """'no space left on device while <doing>: free space on <mount> (<free> of <size> now) and run again'."""
     mount = mount_point(path)
     try:
         st = os.statvfs(mount)
         room = f" ({_size(st.f_bavail * st.f_frsize)} free of {_size(st.f_blocks * st.f_frsize)} now)"
     except OSError:
         room = ""
-    what = "disk quota exceeded" if cause.errno == errno.EDQUOT else "no space left on device"
-    return DiskFull(f"{what} while stage {stage!r} wrote {path}: free space on {mount}{room} and run again; "
-                    "nothing was stored for the stage")
+    what = "disk quota exceeded" if quota else "no space left on device"
+    return f"{what} while {doing}: free space on {mount}{room} and run again"
 
 
 def _size(n: int) -> str:

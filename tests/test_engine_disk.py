@@ -7,12 +7,14 @@ test runs inside that namespace, since the filesystem goes with it. Skipped wher
 from __future__ import annotations
 
 import copy
+import html
 import json
 import os
 import re
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,15 +23,16 @@ from conftest import REPO, TOY_DAG, ToyProject
 TINY_FS = "384k"  # room for the catalog and ingest, not for bulk's 2.5 MiB
 BULK = {"run": "toystages.bulk:run", "inputs": ["ingest"], "params": {"size": 65536, "files": 40, "kind": "bytes"}}
 AFTER = {"run": "toystages.side:run", "inputs": ["ingest", "bulk"]}  # depends on bulk: blocked by its failure
+LATER = {"run": "toystages.side:run", "inputs": ["ingest"]}  # after bulk in the order, not depending on it: not reached
 
 
 def _said(text: str) -> str:
     return " ".join(text.split())
 
 
-def _on_tiny_fs(toy: ToyProject, run_args: list[str]) -> dict:
-    """`facestudio run` then `status --json` with the store on a fresh tmpfs of TINY_FS; what they said, and the
-    store's files afterwards (relative paths), read inside the namespace before the filesystem goes."""
+def _in_namespace(toy: ToyProject, script: str) -> Path:
+    """Run a shell script in a private mount namespace, with STORE (an empty folder for its tmpfs), PY and OUT set;
+    returns OUT, where the script leaves what it found. Skips where a tmpfs cannot be mounted."""
     if os.geteuid() != 0:
         pytest.skip("mounting a tmpfs needs root")
     unshare = shutil.which("unshare")
@@ -42,21 +45,29 @@ def _on_tiny_fs(toy: ToyProject, run_args: list[str]) -> dict:
         pytest.skip(f"cannot mount a tmpfs here: {probe.stderr.strip()}")
     out = toy.root / "out"
     out.mkdir()
-    ds = ["--dataset", str(toy.spec), "--store", str(toy.store)]
-    script = f'''mount -t tmpfs -o size={TINY_FS} tmpfs "$STORE" || exit 97
-"$PY" -m pipeline.cli run {" ".join(ds)} {" ".join(run_args)} > "$OUT/run.out" 2> "$OUT/run.err"
-echo $? > "$OUT/run.rc"
-"$PY" -m pipeline.cli status {" ".join(ds)} --json > "$OUT/status.json" 2> "$OUT/status.err"
-(cd "$STORE" && find . -mindepth 1) > "$OUT/files.txt"
-'''
     env = {**os.environ, "TOY_LOG": str(toy.log), "PYTHONUNBUFFERED": "1", "STORE": str(toy.store),
            "PY": sys.executable, "OUT": str(out), "COLUMNS": "400"}
     proc = subprocess.run([unshare, "-m", "sh", "-c", script], cwd=toy.root, env=env, capture_output=True,
                           text=True, timeout=240)
     assert proc.returncode == 0, proc.stderr
     assert not any(toy.store.iterdir()), "the tmpfs leaked out of its namespace"
+    return out
+
+
+def _on_tiny_fs(toy: ToyProject, run_args: list[str]) -> dict:
+    """`facestudio run`, `status --json` and the QA site with the store on a fresh tmpfs of TINY_FS; what they said,
+    the site's index and the store's files afterwards (relative paths), read before the filesystem goes."""
+    ds = f'--dataset "{toy.spec}" --store "$STORE"'
+    out = _in_namespace(toy, f'''mount -t tmpfs -o size={TINY_FS} tmpfs "$STORE" || exit 97
+"$PY" -m pipeline.cli run {ds} {" ".join(run_args)} > "$OUT/run.out" 2> "$OUT/run.err"
+echo $? > "$OUT/run.rc"
+"$PY" -m pipeline.cli status {ds} --json > "$OUT/status.json" 2> "$OUT/status.err"
+"$PY" -m pipeline.cli report {ds} --out "$OUT/site" > "$OUT/report.out" 2>&1
+(cd "$STORE" && find . -mindepth 1) > "$OUT/files.txt"
+''')
     return {"rc": int((out / "run.rc").read_text()), "said": (out / "run.out").read_text() + (out / "run.err").read_text(),
             "status": json.loads((out / "status.json").read_text()),
+            "site": out / "site",
             "files": [line[2:] for line in (out / "files.txt").read_text().splitlines()]}
 
 
@@ -79,11 +90,17 @@ def _full_disk_is_one_message(toy: ToyProject, run_args: list[str]) -> None:
     assert bulk["state"] == "failed", bulk
     assert _said(bulk["message"]).startswith("no space left on device while stage 'bulk' wrote "), bulk
     assert result["status"]["stages"]["after"]["state"] == "missing"
+    # the QA site: bulk failed with the message, after blocked by it, later never reached as the run stopped at bulk
+    pages = {name: _said(html.unescape(re.sub(r"<[^>]+>", " ", (result["site"] / "stages" / f"{name}.html").read_text())))
+             for name in ("bulk", "after", "later")}
+    assert "no space left on device while stage 'bulk' wrote" in pages["bulk"], pages["bulk"]
+    assert "not run: bulk failed (no space left on device" in pages["after"], pages["after"]
+    assert "not run: the latest run stopped at bulk (no space left on device" in pages["later"], pages["later"]
 
 
 def _bulk_toy(toy: ToyProject, bulk: dict) -> None:
     dag = copy.deepcopy(TOY_DAG)
-    dag["stages"] = {"ingest": dag["stages"]["ingest"], "bulk": bulk, "after": AFTER}
+    dag["stages"] = {"ingest": dag["stages"]["ingest"], "bulk": bulk, "after": AFTER, "later": LATER}
     toy.write_dag(dag)
 
 
@@ -152,3 +169,36 @@ def test_every_image_write_goes_through_write_image():
                 if re.search(r"\bimwrite\b", line.split("#")[0]):
                     bare.append(f"{path.relative_to(REPO)}:{n}: {line.strip()}")
     assert not bare, "cv2.imwrite returns False on failure; use stages.image_io.write_image:\n" + "\n".join(bare)
+
+
+@pytest.mark.parametrize(("free_kb", "doing"), [(0, "taking the store's lock"), (40, "writing the catalog")],
+                         ids=["lock", "catalog"])
+def test_a_full_disk_under_the_lock_or_the_catalog_is_one_message(toy, free_kb, doing):
+    """A store that fills up outside any stage: with nothing left the lock cannot be written, with a little left
+    SQLite cannot grow the catalog. Either is one message and exit 2; with space freed, the next run completes
+    and verify finds the store intact."""
+    ds = f'--dataset "{toy.spec}" --store "$STORE" --workers 1'
+    toy.set_number("a", 9, 9)  # the second run has work to record: ingest and what follows rerun
+    number, aside = toy.root / "data" / "takes" / "a" / "9.txt", toy.root / "9.txt"
+    number.rename(aside)
+    out = _in_namespace(toy, f'''mount -t tmpfs -o size=1m tmpfs "$STORE" || exit 97
+"$PY" -m pipeline.cli run {ds} > "$OUT/first.out" 2>&1 || exit 98
+avail=$(df -k --output=avail "$STORE" | tail -1)
+dd if=/dev/zero of="$STORE/filler" bs=1k count=$((avail - {free_kb})) 2>/dev/null
+mv "{aside}" "{number}"
+"$PY" -m pipeline.cli run {ds} > "$OUT/full.out" 2>&1
+echo $? > "$OUT/full.rc"
+rm "$STORE/filler"
+"$PY" -m pipeline.cli run {ds} --json > "$OUT/freed.json" 2> "$OUT/freed.err"
+"$PY" -m pipeline.cli verify --store "$STORE" > "$OUT/verify.out" 2>&1
+echo $? > "$OUT/verify.rc"
+''')
+    said = (out / "full.out").read_text()
+    assert int((out / "full.rc").read_text()) == 2, said
+    assert "Traceback" not in said, said
+    found = re.findall(rf"no space left on device while {re.escape(doing)} (\S+): free space on (\S+) \(", _said(said))
+    assert len(found) == 1, said
+    assert found[0][1] == str(toy.store) and found[0][0].startswith(str(toy.store) + "/"), found
+    freed = json.loads((out / "freed.json").read_text())
+    assert freed["ok"] and freed["stages"]["ingest"]["state"] == "ran", freed
+    assert int((out / "verify.rc").read_text()) == 0, (out / "verify.out").read_text()
