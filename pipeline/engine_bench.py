@@ -7,7 +7,8 @@ recording is 32 x 9,200 = 294,400 camera-frames.
 
 Knobs (environment): FACESTUDIO_BENCH_CHUNKS, the fan-out stage's chunk count (default 1000, at least 8: the
 touched source is number 7; the smoke test in tests/test_bench.py runs 100); FACESTUDIO_BENCH_SCALE, the item
-counts of `engine.scale`, multiples of 32 (default 1024,10240,102400,307200).
+counts of `engine.scale`, multiples of 32 (default 1024,10240,102400,307200); FACESTUDIO_BENCH_REPEATS, the
+runs whose median `engine.scale` reports (default 3).
 """
 
 from __future__ import annotations
@@ -170,17 +171,18 @@ def engine_scale_benchmarks() -> list[Result]:
     """Status and a no-op rerun from 1k to 300k items; the per-item slope between the two largest counts."""
     results: list[Result] = []
     rows = []
+    repeats = int(os.environ.get("FACESTUDIO_BENCH_REPEATS", 3))
     for items in scale_items():
         with tempfile.TemporaryDirectory(prefix="fs-bench-scale-") as tmp:
             root = Path(tmp)
             spec, store = write_scale_project(root / "project", items), root / "store"
             first = _run(spec, store, 1)
             assert first["states"]["fan"].chunks_computed == -(-items // SCALE_CHUNK), first["states"]["fan"]
-            noop = statistics.median(_run(spec, store, 1)["wall"] for _ in range(3))
-            status = statistics.median(_plan_seconds(spec, store) for _ in range(3))
+            noop = statistics.median(_run(spec, store, 1)["wall"] for _ in range(repeats))
+            status = statistics.median(_plan_seconds(spec, store) for _ in range(repeats))
             args = ("--dataset", str(spec), "--store", str(store), "--json")
-            cli_noop = statistics.median(_cli_seconds("run", *args) for _ in range(3))
-            cli_status = statistics.median(_cli_seconds("status", *args) for _ in range(3))
+            cli_noop = statistics.median(_cli_seconds("run", *args) for _ in range(repeats))
+            cli_status = statistics.median(_cli_seconds("status", *args) for _ in range(repeats))
             assert all(s.state == RunState.CACHED for s in _run(spec, store, 1)["states"].values())
         row = {"items": items, "first_run_s": first["wall"], "noop_rerun_s": noop, "status_s": status,
                "noop_rerun_cli_s": cli_noop, "status_cli_s": cli_status}
@@ -189,7 +191,7 @@ def engine_scale_benchmarks() -> list[Result]:
             results.append({"name": f"engine.scale.{name}.items{items}", "value": row[name], "unit": "s",
                             **({"target": "< 1"} if name == "noop_rerun_s" and items >= 294_400 else {}),
                             "details": {"items": items, "chunks": -(-items // SCALE_CHUNK),
-                                        "first_run_s": first["wall"]}})
+                                        "first_run_s": first["wall"], "runs": repeats}})
     if len(rows) >= 2:
         a, b = rows[-2], rows[-1]
         for name in ("noop_rerun_s", "status_s"):

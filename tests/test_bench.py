@@ -21,7 +21,8 @@ from conftest import REPO, TinyRun
 SMOKE_ENV = {
     "FACESTUDIO_BENCH_PRESET": "tiny",
     "FACESTUDIO_BENCH_CHUNKS": "100",                      # engine: a 100-chunk fan-out stage (default 1000)
-    "FACESTUDIO_BENCH_SCALE": "64,1024",                   # engine.scale: 2 and 32 frames of 32 cameras (to 307,200)
+    "FACESTUDIO_BENCH_SCALE": "64,1024",                   # engine.scale: 2 and 32 frames of 32 cameras (to 307,200),
+    "FACESTUDIO_BENCH_REPEATS": "1",                       # each timed once (default: the median of 3)
     "FACESTUDIO_BENCH_CAPTURE_WORDS": "1",                 # capture: one word, no expression take, 4 board captures
     "FACESTUDIO_BENCH_CAPTURE_EXPRESSIONS": "",
     "FACESTUDIO_BENCH_CAPTURE_BOARDS": "4",
@@ -123,7 +124,7 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     # engine.scale: the knob's two sizes, each a no-op; chunks of 16 frames, the slope taken between the two.
     for items in (64, 1024):
         scale = details[f"engine.scale.noop_rerun_s.items{items}"]
-        assert (scale["items"], scale["chunks"]) == (items, -(-items // 512)), scale
+        assert (scale["items"], scale["chunks"], scale["runs"]) == (items, -(-items // 512), 1), scale
     assert details["engine.scale.noop_rerun_s_per_item_us"]["between"] == [64, 1024]
     # capture.storage: the tiny store's capture artifact, by folder, each of the recording's files kept once.
     storage = details["capture.bytes_per_camera_frame.tiny"]

@@ -45,9 +45,12 @@ def cluster(tmp_path: Path) -> Iterator[str]:
         with Client(address, timeout=60) as client:
             client.wait_for_workers(2, timeout=60)
         yield address
+        with Client(address, timeout=60) as client:
+            client.shutdown()  # scheduler and workers at once: quicker than a SIGTERM to each (8 s)
     finally:
         for proc in reversed(procs):
-            proc.terminate()
+            if proc.poll() is None:
+                proc.terminate()
         for proc in procs:
             try:
                 proc.wait(timeout=30)
