@@ -109,6 +109,15 @@ class FaceDetector:
         return boxes[order], np.asarray(scores, dtype=np.float64)[order]
 
 
+@lru_cache(maxsize=4)
+def _shape_predictor(path: str, size: int, mtime_ns: int):
+    """dlib's model in the file, read once per process and file version: the pretrained one is 100 MB and took a
+    second to load in every chunk (45 s of the demo's landmarks); calls on it only read it."""
+    import dlib
+
+    return dlib.shape_predictor(path)
+
+
 @dataclass
 class Predictor:
     """A 68-point shape predictor with the box convention it was trained on; counts its calls and time."""
@@ -121,9 +130,8 @@ class Predictor:
 
     @classmethod
     def load(cls, path: Path, convention: BoxConvention, name: str) -> Predictor:
-        import dlib
-
-        return cls(dlib.shape_predictor(str(path)), convention, name)
+        st = Path(path).stat()
+        return cls(_shape_predictor(str(path), st.st_size, st.st_mtime_ns), convention, name)
 
     @classmethod
     def pretrained(cls) -> Predictor:
