@@ -153,6 +153,20 @@ F = TypeVar("F", bound=Callable[..., Any])
 C = TypeVar("C", bound=type)
 
 
+def _catalog_error(path: Path, exc: sqlite3.Error, writing: bool) -> UserError | None:
+    """The catalog's UserError for an SQLite error about a damaged file, a full disk or (when writing) a refused
+    write; None for any other."""
+    code = (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
+    if code in (_CORRUPT, _NOTADB):
+        return CatalogCorrupt(path, f"SQLite: {exc}")
+    if code == _FULL:  # SQLite's own ENOSPC: its journal, WAL or the file itself could not grow
+        return DiskFull(disk_full_message(f"writing the catalog {path}", path)
+                        + "; the run's last steps may be missing from the catalog")
+    if code in _CANNOT_WRITE and writing:
+        return CatalogNotWritable(f"cannot write the catalog {path}: {exc}")
+    return None
+
+
 def _guarded(fn: F) -> F:
     """Turn SQLite's errors about a damaged file or a refused write into the catalog's UserErrors."""
     @functools.wraps(fn)
@@ -160,15 +174,10 @@ def _guarded(fn: F) -> F:
         try:
             return fn(self, *args, **kwargs)
         except sqlite3.Error as exc:
-            code = (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
-            if code in (_CORRUPT, _NOTADB):
-                raise CatalogCorrupt(self.path, f"SQLite: {exc}") from None
-            if code == _FULL:  # SQLite's own ENOSPC: its journal, WAL or the file itself could not grow
-                raise DiskFull(disk_full_message(f"writing the catalog {self.path}", self.path)
-                               + "; the run's last steps may be missing from the catalog") from None
-            if code in _CANNOT_WRITE and self.writable:
-                raise CatalogNotWritable(f"cannot write the catalog {self.path}: {exc}") from None
-            raise
+            error = _catalog_error(self.path, exc, self.writable)
+            if error is None:
+                raise
+            raise error from None
     return wrapper  # type: ignore[return-value]
 
 
@@ -227,15 +236,10 @@ class Catalog:
         except sqlite3.Error as exc:
             if db is not None:
                 db.close()
-            code = (getattr(exc, "sqlite_errorcode", 0) or 0) & 0xFF
-            if code in (_CORRUPT, _NOTADB):
-                raise CatalogCorrupt(self.path, f"SQLite: {exc}") from None
-            if code == _FULL:  # SQLite's own ENOSPC: its journal, WAL or the file itself could not grow
-                raise DiskFull(disk_full_message(f"writing the catalog {self.path}", self.path)
-                               + "; the run's last steps may be missing from the catalog") from None
-            if code in _CANNOT_WRITE:
-                raise CatalogNotWritable(f"cannot write the catalog {self.path}: {exc}") from None
-            raise
+            error = _catalog_error(self.path, exc, writing=True)
+            if error is None:
+                raise
+            raise error from None
         self.db.close()
         self.db = db
         self.writable = True
