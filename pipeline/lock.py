@@ -14,7 +14,7 @@ from typing import Any
 import psutil
 
 from .errors import StaleLock, StoreLocked, UserError
-from .store import DISK_FULL, DiskFull, disk_full_message
+from .store import DiskFull, disk_full_cause, disk_full_message
 
 
 def _describe(owner: dict[str, Any]) -> str:
@@ -66,10 +66,11 @@ class StoreLock:
                 json.dump(owner, f)
         except OSError as exc:
             self.path.unlink(missing_ok=True)  # an empty lock would stop every later run as "unreadable"
-            if exc.errno not in DISK_FULL:
+            cause = disk_full_cause(exc)
+            if cause is None:
                 raise
             raise DiskFull(disk_full_message(f"taking the store's lock {self.path}", self.path,
-                                             exc.errno == errno.EDQUOT)) from None
+                                             cause.errno == errno.EDQUOT)) from None
         self.held = True
 
     def release(self) -> None:
