@@ -5,6 +5,8 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 APT_PACKAGES := mrcal python3-mrcal libegl1 libgl1-mesa-dri chromium chromium-driver libjs-three
 DATASET ?= datasets/demo.yaml
+# pytest-xdist workers (tests/conftest.py: they share one tiny run); the 15-minute budget is for 2 cores
+TEST_WORKERS ?= 2
 
 .PHONY: setup system-packages demo test bench report clean
 
@@ -39,7 +41,7 @@ demo: setup
 
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: setup
 	$(BIN)/facestudio bench --json bench.json

@@ -147,22 +147,48 @@ def _store_snapshot(root: Path) -> dict[str, object]:
     return files
 
 
+def _run_tiny(folder: Path) -> TinyRun:
+    """The tiny preset into folder/store, or the run already there (summary.json is written last)."""
+    summary = folder / "summary.json"
+    if not summary.exists():
+        store = folder / "store"
+        shutil.rmtree(store, ignore_errors=True)  # a run that did not finish
+        proc = facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(store), "--json")
+        assert json.loads(proc.stdout)["ok"], proc.stdout
+        summary.write_text(proc.stdout)
+    return TinyRun(folder / "store", json.loads(summary.read_text()))
+
+
 @pytest.fixture(scope="session")
-def tiny(tmp_path_factory) -> TinyRun:
+def tiny(tmp_path_factory, worker_id: str) -> TinyRun:
     """The tiny synthetic preset, every stage, run once; tests share its store and only read it.
 
-    A test that runs a command on a store (a changed spec, a report, an export) takes `tiny_copy`.
-    At the end of the session the shared store must be as the run left it, file for file.
+    Under pytest-xdist the workers share one run: the first to need it runs it under a file lock in their common
+    temporary folder, the others wait for it there. A test that runs a command on a store (a changed spec, a report,
+    an export) takes `tiny_copy`. At the end of the session the shared store must be as the run left it, file for file.
     """
-    store = tmp_path_factory.mktemp("tiny") / "store"
-    proc = facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(store), "--json")
-    run = TinyRun(store, json.loads(proc.stdout))
-    assert run.summary["ok"], proc.stdout
+    if worker_id == "master":
+        run = _run_tiny(tmp_path_factory.mktemp("tiny"))
+    else:
+        from filelock import FileLock
+
+        shared = tmp_path_factory.getbasetemp().parent / "tiny"
+        shared.mkdir(exist_ok=True)
+        with FileLock(str(shared / "lock")):
+            run = _run_tiny(shared)
+    store = run.store
     before = _store_snapshot(store)
     yield run
     after = _store_snapshot(store)
     changed = sorted(k for k in before.keys() | after.keys() if before.get(k) != after.get(k))
     assert not changed, f"a test wrote into the shared tiny store (use tiny_copy): {changed[:10]}"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """The test files that do without the tiny run first: under pytest-xdist one worker runs the tiny preset while
+    the other gets on with those."""
+    uses_tiny = {item.path for item in items if "tiny" in getattr(item, "fixturenames", ())}
+    items.sort(key=lambda item: item.path in uses_tiny)
 
 
 @pytest.fixture

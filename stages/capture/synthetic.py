@@ -10,7 +10,7 @@ Poses follow docs/conventions.md: a frame's head pose is a pose6 of the face fra
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -126,12 +126,13 @@ def place_board(mesh, outline: np.ndarray, T_world_board: np.ndarray) -> None:
 
 
 def board_captures(spec: SyntheticSpec, cameras: list[Camera], renderer: Renderer, T_world_board: list[np.ndarray],
-                   seed: int) -> Iterator[tuple[int, Camera, np.ndarray]]:
-    """(capture index, camera, RGB image) of the board at each pose, seen by every camera through its sensor."""
+                   seed: int, captures: Sequence[int] | None = None) -> Iterator[tuple[int, Camera, np.ndarray]]:
+    """(capture index, camera, RGB image) of the board at each pose, seen by every camera through its sensor;
+    `captures`: only these capture indices (the same images as in the whole series)."""
     board = parse_board(spec.board)
     sheet, outline = board_mesh(renderer, board)
-    for n, T in enumerate(T_world_board):
-        place_board(sheet, outline, T)
+    for n in range(len(T_world_board)) if captures is None else captures:
+        place_board(sheet, outline, T_world_board[n])
         for ci, cam in enumerate(cameras):
             ideal = renderer.render(cam, [sheet], BACKGROUND)
             yield n, cam, sensor(ideal, cam, np.random.default_rng([seed, ci, 10_000 + n]), spec.noise_sigma, spec.blur_sigma)
