@@ -2,13 +2,14 @@
 
 Training throughput is frames per second of `VAETask.train_step` (encoder, decoder, discriminator and both
 optimiser steps, as the trainer calls it, torch's deterministic mode on), after one warm-up step; decode
-latency is milliseconds per `FaceVAE.decode` of one latent (batch 1, what synthesis calls per frame), after one
-warm-up call. Inputs are the normalised tensors the networks see; random ones of the right shapes where no
+latency is milliseconds per `FaceVAE.decode` of one latent (batch 1, what synthesis calls per frame), the median
+call after one warm-up call. Inputs are the normalised tensors the networks see; random ones of the right shapes where no
 data are given (the cost does not depend on the values).
 """
 
 from __future__ import annotations
 
+import statistics
 import time
 from dataclasses import dataclass
 
@@ -19,13 +20,16 @@ from .model import FaceVAE, VAEConfig, VAETask
 
 
 def decode_latency_ms(vae: FaceVAE, z: Tensor, repeats: int = 20) -> float:
-    """Milliseconds per vae.decode(z) (z (1, L): one frame at batch 1), the mean of `repeats` calls."""
+    """Milliseconds per vae.decode(z) (z (1, L): one frame at batch 1), the median of `repeats` calls: a latency, which
+    one call held up by another process on the machine should not move as it moves a mean."""
+    times = []
     with torch.no_grad():
         vae.decode(z)
-        t0 = time.perf_counter()
         for _ in range(repeats):
+            t0 = time.perf_counter()
             vae.decode(z)
-    return 1000 * (time.perf_counter() - t0) / repeats
+            times.append(time.perf_counter() - t0)
+    return 1000 * statistics.median(times)
 
 
 @dataclass(frozen=True)
