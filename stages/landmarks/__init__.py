@@ -55,12 +55,21 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     take = chunk[0].group
     frames = [int(i.id.rsplit("/", 1)[1]) for i in chunk]
 
+    gt = ground_truth(capture.path)
+    # with ground truth the scoring reads every frame again: keep them decoded (a synthetic recording's small frames)
+    decoded: dict[tuple[int, int], np.ndarray] = {}
+
     def image(t: int, c: int) -> np.ndarray:
+        if (t, c) in decoded:
+            return decoded[t, c]
         path = capture.file(f"frames/{take}/{session.cameras[c]}/{frames[t]:06d}.png")
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise UserError(f"{path}: cannot decode this frame")
-        return np.ascontiguousarray(bgr[:, :, ::-1])
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        if gt is not None:
+            decoded[t, c] = rgb
+        return rgb
 
     started = time.perf_counter()
     result = locate_landmarks(image, len(frames), cameras, predictor, pretrained, FaceDetector(p.upsample),
@@ -69,7 +78,6 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     arrays = {name: getattr(result, name) for name in result.__dataclass_fields__}
     ctx.metrics.update({"seconds": seconds, "camera_frames": len(frames) * len(cameras),
                         "predictor_calls": predictor.calls, "predictor_seconds": predictor.seconds})
-    gt = ground_truth(capture.path)
     if gt is not None:
         truth = gt.take(take)["landmarks2d"][frames]
         annotated = set(trained.annotated)
