@@ -16,6 +16,8 @@ import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
+# Two pytest-xdist workers share the cores: torch's OpenMP threads sleep at once rather than spin (stages.learning)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 SHARED = REPO.parent / "shared" / "datasets"
 
 TOY_DAG = {

@@ -14,10 +14,11 @@ from pipeline.context import StageContext
 
 
 def run(ctx: StageContext) -> None:
-    import os
     import time
 
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as in the vae: spinning OpenMP threads slow small nets
+    from stages.learning import set_openmp_spin
+
+    set_openmp_spin()
     import numpy as np
     import torch
 

@@ -16,10 +16,9 @@ from pipeline.context import StageContext
 
 
 def run(ctx: StageContext) -> None:
-    import os
+    from stages.learning import set_openmp_spin
 
-    # OpenMP threads that spin while they wait slow training 6-8 times where other work shares the cores
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    set_openmp_spin()
     import numpy as np
     import torch
 

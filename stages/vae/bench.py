@@ -22,15 +22,17 @@ Knobs (environment):
 A cheap smoke test on tiny: FACESTUDIO_BENCH_PRESET=tiny FACESTUDIO_BENCH_VAE_EPOCHS=2 FACESTUDIO_BENCH_VAE_STEPS=1
 FACESTUDIO_BENCH_VAE_PAPER=0 (a few seconds besides the roi it needs).
 
-Set OMP_WAIT_POLICY=PASSIVE before torch is imported (this module does, when it is imported first): OpenMP threads
-that spin while they wait slow torch 5-50 times where other work shares the cores.
+torch's OpenMP threads wait as in the stages (stages.learning.set_openmp_spin, when this module is imported before
+torch): a short spin, unless the environment says otherwise (OMP_WAIT_POLICY=PASSIVE where other work shares the cores).
 """
 
 from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+from stages.learning import set_openmp_spin
+
+set_openmp_spin()
 
 import tempfile  # noqa: E402
 from pathlib import Path  # noqa: E402
