@@ -31,6 +31,7 @@ from .spec import Dataset
 from .states import DONE, RunState, RunStatus
 from .store import (
     CHUNK_META,
+    CHUNKS_DIR,
     LOG,
     ArtifactLogHandler,
     ArtifactStore,
@@ -425,10 +426,10 @@ class Engine:
         known: dict[str, str] = {}
         for chunk, ck in zip(chunks, keys):
             src = self.store.chunk_dir(stage.name, ck)
-            dst = ctx.out_dir / "chunks" / ck
+            dst = ctx.out_dir / CHUNKS_DIR / ck
             link_tree(src, dst)
             meta = read_chunk_meta(src)
-            known.update({f"chunks/{ck}/{rel}": d for rel, d in meta["files"].items()})
+            known.update({f"{CHUNKS_DIR}/{ck}/{rel}": d for rel, d in meta["files"].items()})
             ctx.chunks.append(ChunkResult(ck, chunk, dst, meta["metrics"]))
         return known
 

@@ -25,11 +25,12 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
-from .hashing import file_sha256, tree_digest
+from .hashing import digest_parts, file_sha256
 
 MANIFEST = "manifest.json"
 LOG = "log.txt"
 CHUNK_META = "chunk.json"  # a chunk's items, metrics and timing: bookkeeping, not content
+CHUNKS_DIR = "chunks"  # a fan-out artifact's chunks, each in chunks/<chunk key>/
 REPORT_DIR = "report"
 HISTORY = "history.jsonl"  # beside the catalog: finished runs and QA decisions, append-only
 
@@ -41,7 +42,15 @@ def is_content(rel: str) -> bool:
 
 
 def content_digest(files: dict[str, str]) -> str:
-    return tree_digest({rel: d for rel, d in files.items() if is_content(rel)})
+    """The digest downstream keys are made of: the content files, a chunk's by their place inside the chunk
+    (`chunks/<chunk key>/<rel>` counts as `chunks/<rel>`), so that new code making the same output in every chunk,
+    under new chunk keys, leaves this digest and every downstream key as they were."""
+    return digest_parts(sorted(f"{_without_chunk_key(rel)}\t{d}" for rel, d in files.items() if is_content(rel)))
+
+
+def _without_chunk_key(rel: str) -> str:
+    parts = rel.split("/", 2)
+    return f"{CHUNKS_DIR}/{parts[2]}" if len(parts) == 3 and parts[0] == CHUNKS_DIR else rel
 
 
 def hash_tree(root: Path, known: dict[str, str] | None = None) -> dict[str, str]:

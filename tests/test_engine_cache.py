@@ -52,6 +52,22 @@ def test_code_change_with_identical_output_stops_propagation(toy):
     assert again["stages"]["final"]["state"] == "cached"
 
 
+def test_new_fan_out_code_with_identical_output_keeps_downstream_keys(toy):
+    """Every chunk reruns under a new chunk key and makes the same files: downstream is not made again."""
+    first = toy.run()
+    square = toy.root / "toystages" / "square.py"
+    square.write_text(square.read_text().replace("value ** ctx.params['power']", "value ** int(ctx.params['power'])"))
+    toy.executions()
+    again = toy.run()
+    assert ran(again) == {"square"} and again["stages"]["square"]["chunks_reused"] == 0
+    assert again["stages"]["square"]["chunks_computed"] == first["stages"]["square"]["chunks_computed"] == 6
+    assert again["stages"]["square"]["key"] != first["stages"]["square"]["key"]
+    assert again["stages"]["square"]["digest"] == first["stages"]["square"]["digest"]
+    assert {s: again["stages"][s]["key"] for s in ("summary", "final")} == \
+           {s: first["stages"][s]["key"] for s in ("summary", "final")}
+    assert {e.split()[0] for e in toy.executions()} == {"square.chunk", "square"}  # its chunks and its gather only
+
+
 def test_input_file_change_reruns_one_chunk(toy):
     first = toy.run()
     toy.set_number("a", 3, 4)
