@@ -35,6 +35,7 @@ def file_sha256(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
-def tree_digest(file_digests: Mapping[str, str]) -> str:
-    """The digest of a set of files given as relative path -> sha256."""
-    return digest_parts(f"{rel}\t{d}" for rel, d in sorted(file_digests.items()))
+def tree_digest(file_digests: Mapping[str, str] | Iterable[tuple[str, str]]) -> str:
+    """The digest of a set of files given as relative path -> sha256 (or (path, sha256) pairs, a path more than once)."""
+    pairs = file_digests.items() if isinstance(file_digests, Mapping) else file_digests
+    return digest_parts(f"{rel}\t{d}" for rel, d in sorted(pairs))

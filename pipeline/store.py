@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import UserError
-from .hashing import digest_parts, file_sha256
+from .hashing import file_sha256, tree_digest
 
 MANIFEST = "manifest.json"
 LOG = "log.txt"
@@ -45,7 +45,7 @@ def content_digest(files: dict[str, str]) -> str:
     """The digest downstream keys are made of: the content files, a chunk's by their place inside the chunk
     (`chunks/<chunk key>/<rel>` counts as `chunks/<rel>`), so that new code making the same output in every chunk,
     under new chunk keys, leaves this digest and every downstream key as they were."""
-    return digest_parts(sorted(f"{_without_chunk_key(rel)}\t{d}" for rel, d in files.items() if is_content(rel)))
+    return tree_digest((_without_chunk_key(rel), d) for rel, d in files.items() if is_content(rel))
 
 
 def _without_chunk_key(rel: str) -> str:

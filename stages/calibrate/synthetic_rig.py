@@ -52,9 +52,10 @@ def rig_captures(preset: Path, workers: int | None = None) -> RigCaptures:
     else:
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             found = list(pool.map(job, shares))
-    detections = sorted((d for share in found for d in share[0]), key=lambda d: d[:2])
+    order = {c.id: k for k, c in enumerate(cameras)}
+    detections = sorted((d for share in found for d in share[0]), key=lambda d: (d[0], order[d[1]]))
     views: dict[str, list[View]] = {c.id: [] for c in cameras}
-    for n, _, cam_id, detection in detections:
+    for n, cam_id, detection in detections:
         views[cam_id].append(View(f"{n:03d}", detection))
     coefficients = params.get("calibrate", {}).get("coefficients", 8)
     return RigCaptures(cameras, board, views, {c.id: (c.width, c.height) for c in cameras}, coefficients,
@@ -62,14 +63,13 @@ def rig_captures(preset: Path, workers: int | None = None) -> RigCaptures:
 
 
 def _detect_captures(spec, cameras: list[Camera], T_world_board: list[np.ndarray], seed: int,
-                     captures: list[int]) -> tuple[list[tuple[int, int, str, Detection]], float]:
-    """One worker's share: (capture, camera order, camera id, detection) of every board it finds, and the
-    seconds spent detecting."""
+                     captures: list[int]) -> tuple[list[tuple[int, str, Detection]], float]:
+    """One worker's share: (capture, camera id, detection) of every board it finds, and the seconds spent
+    detecting."""
     from stages.capture.render import Renderer
     from stages.capture.synthetic import board_captures
 
     board = parse_board(spec.board)
-    order = {c.id: k for k, c in enumerate(cameras)}
     found, detect_s = [], 0.0
     for n, cam, rgb in board_captures(spec, cameras, Renderer(supersample=spec.supersample), T_world_board, seed,
                                       captures):
@@ -78,5 +78,5 @@ def _detect_captures(spec, cameras: list[Camera], T_world_board: list[np.ndarray
         detection = detect(board, gray)
         detect_s += time.perf_counter() - t0
         if len(detection):
-            found.append((n, order[cam.id], cam.id, detection))
+            found.append((n, cam.id, detection))
     return found, detect_s
