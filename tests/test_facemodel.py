@@ -59,18 +59,30 @@ def test_ict_facekit_rig_through_the_stage(tiny_copy, tmp_path):
     metrics = json.loads((tiny_copy.store / "facemodel" / summary["stages"]["facemodel"]["key"]
                           / "manifest.json").read_text())["metrics"]
     print("ICT-FaceKit: 15 components explain", metrics["explained_variance"])
-    assert metrics["targets"] == 57 and metrics["vertices"] == 26719
+    # 26,719 vertices, 1,997 of them on UV seams with a second UV (28,911 vt lines, some of them equal)
+    assert metrics["targets"] == 57 and metrics["vertices"] == 26719 + 1997 and metrics["seam_copies"] == 1997
     assert metrics["explained_variance"] >= 0.90
+    from stages.capture.face_rig import read_obj
+    from stages.facemodel.model import FaceModel
+
+    model = FaceModel.load(tiny_copy.store / "facemodel" / summary["stages"]["facemodel"]["key"] / "model.npz")
+    obj = read_obj(ict / "FaceXModel" / "generic_neutral_mesh.obj")
+    # every corner keeps the UV the file gives it (collapsed to one UV per vertex, 3,736 triangles had a wrong one)
+    np.testing.assert_array_equal(model.uvs[model.faces], obj.corner_uvs)
+    np.testing.assert_array_equal(model.welded_faces, obj.faces)  # the weld gives back the rig's own topology
+    np.testing.assert_array_equal(model.x0[model.weld], model.x0)  # copies sit where their vertex is
+    np.testing.assert_array_equal(model.basis[:, model.weld], model.basis)  # and move with it
+    np.testing.assert_array_equal(model.landmarks, ict_landmarks(ict))  # originals keep their ids
 
 
 def test_decimated_mesh_carries_the_basis(tiny):
-    from stages.facemodel.model import FaceModel, decimate, transfer
+    from stages.facemodel.model import FaceModel, decimate
 
     model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
-    verts, faces = decimate(model.x0, model.faces, 6000)
+    idx, verts, faces = decimate(model.x0, model.faces, 6000)
     assert 5000 <= len(faces) <= 6500
-    idx = transfer(model.x0, verts)
-    np.testing.assert_allclose(model.x0[idx], verts, atol=1e-9)  # no optimal placement: a vertex subset
+    np.testing.assert_array_equal(model.x0[idx], verts)  # no optimal placement: a vertex subset, ids carried along
+    assert len(np.unique(idx)) == len(idx) and faces.max() < len(idx)
 
 
 def _write_face_rig(folder: Path, n_targets: int = 2) -> None:

@@ -187,6 +187,7 @@ def test_rig_without_uvs_is_unwrapped_and_remapped(tmp_path):
         where.setdefault(tuple(p), []).append(i)
     assert len(where) == len(v)
     for copies in where.values():
+        assert (model.weld[copies] == min(copies)).all()  # the weld names each copy's first one
         for c in copies[1:]:
             np.testing.assert_allclose(model.basis[:, c], model.basis[:, copies[0]], rtol=0, atol=1e-12)
 

@@ -4,8 +4,9 @@
 with Gaussian features (brow ridge, eye sockets, nose, cheeks, lips, chin), a mouth slit whose lower
 lip can part from the upper one, and a mouth interior (cavity, upper and lower teeth, tongue) so that
 opening the mouth changes the appearance as in a real capture. `load_face_rig()` reads a supplied face rig
-(neutral OBJ + target OBJs + landmarks.json), such as ICT-FaceKit. ("Rig" alone, in calibration/, is the
-camera rig.)
+(neutral OBJ + target OBJs + landmarks.json), such as ICT-FaceKit, split at its UV seams
+(stages/mesh_geometry.py: a vertex with two UVs becomes two vertices, `FaceRig.weld` naming their geometric
+vertex). ("Rig" alone, in calibration/, is the camera rig.)
 
 The face frame (docs/conventions.md): metres, x to the actor's left (image right for a frontal camera),
 y up, z out of the face.
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import UserError
+from stages.mesh_geometry import split_seams
 
 # Controls of the procedural face rig; each is one expression target (a per-vertex displacement).
 CONTROLS = (
@@ -39,7 +41,7 @@ EYE_CENTRES = ((-0.032, 0.022), (0.032, 0.022))
 
 @dataclass
 class FaceRig:
-    """A triangle mesh with per-vertex UVs, expression targets as deltas, and 68 landmark ids."""
+    """A triangle mesh with per-vertex UVs (split at UV seams), expression targets as deltas, and 68 landmark ids."""
 
     vertices: np.ndarray  # (N, 3) float64, metres
     faces: np.ndarray  # (F, 3) int32, counter-clockwise seen from outside
@@ -51,6 +53,7 @@ class FaceRig:
     name: str = "rig"
     meta: dict = field(default_factory=dict)
     eyes: EyePainter | None = None  # repaints painted eyes per frame (the procedural head; None: static albedo)
+    weld: np.ndarray | None = None  # (N,) for a rig split at UV seams (stages/mesh_geometry.py); None: no seams
 
     def deformed(self, weights: dict[str, float] | np.ndarray) -> np.ndarray:
         """Neutral plus the weighted sum of targets (weights by name, or an array in `targets` order)."""
@@ -418,14 +421,20 @@ def _smooth_noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray
 
 # --- face rig files: OBJ meshes, landmarks.json, albedo.png ---
 
-def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None) -> None:
+def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarray | None = None,
+              weld: np.ndarray | None = None) -> None:
+    """An OBJ of the mesh; with `weld` (a mesh split at UV seams) the copies are written as one vertex with a UV per
+    corner, as the rig came, and read_obj + split_seams give this numbering back."""
+    faces = np.asarray(faces)
+    v_faces = faces if weld is None else weld[faces]
+    kept = len(vertices) if weld is None else int((weld == np.arange(len(weld))).sum())  # the originals come first
     lines = ["# facestudio rig mesh, metres"]
-    lines += [f"v {a:.7f} {b:.7f} {c:.7f}" for a, b, c in vertices]
+    lines += [f"v {a:.7f} {b:.7f} {c:.7f}" for a, b, c in vertices[:kept]]
     if uvs is not None:
         lines += [f"vt {a:.7f} {b:.7f}" for a, b in uvs]
-        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in faces + 1]
+        lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(v_faces + 1, faces + 1)]
     else:
-        lines += [f"f {a} {b} {c}" for a, b, c in faces + 1]
+        lines += [f"f {a} {b} {c}" for a, b, c in v_faces + 1]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -436,9 +445,9 @@ def write_face_rig(rig: FaceRig, folder: Path) -> None:
     from stages.image_io import write_image
 
     (folder / "targets").mkdir(parents=True, exist_ok=True)
-    write_obj(folder / "neutral.obj", rig.vertices, rig.faces, rig.uvs)
+    write_obj(folder / "neutral.obj", rig.vertices, rig.faces, rig.uvs, rig.weld)
     for name, delta in rig.targets.items():
-        write_obj(folder / "targets" / f"{name}.obj", rig.vertices + delta, rig.faces)
+        write_obj(folder / "targets" / f"{name}.obj", rig.vertices + delta, rig.faces, weld=rig.weld)
     meta = {"landmarks": rig.landmarks.tolist(), "units": "m", "name": rig.name}
     if rig.parts is not None:
         meta["parts"] = rig.parts.tolist()
@@ -451,12 +460,12 @@ def write_face_rig(rig: FaceRig, folder: Path) -> None:
 class ObjMesh:
     vertices: np.ndarray
     faces: np.ndarray
-    uvs: np.ndarray | None
+    corner_uvs: np.ndarray | None  # (F, 3, 2): a UV per face corner, as OBJ gives them
     topology: str  # digest of the face lines: equal topology, equal digest
 
 
 def read_obj(path: Path, faces_needed: bool = True) -> ObjMesh:
-    """Vertices, triangles (polygons fanned) and per-vertex UVs (None when absent) of an OBJ file."""
+    """Vertices, triangles (polygons fanned) and per-corner UVs (None when absent) of an OBJ file."""
     import hashlib
 
     try:
@@ -488,15 +497,18 @@ def read_obj(path: Path, faces_needed: bool = True) -> ObjMesh:
     f = np.where(f < 0, f + len(v) + 1, f) - 1
     if f.min() < 0 or f.max() >= len(v):
         raise UserError(f"{path}: a face refers to a vertex that does not exist")
-    uvs = None
+    corner_uvs = None
     t_lines = [ln[3:] for ln in lines if ln.startswith("vt ")]
     ft = np.array(face_tex, dtype=np.int64) - 1
     if t_lines and (ft >= 0).all():
-        t = np.array([ln.split()[:2] for ln in t_lines], dtype=np.float64)
-        # OBJ UVs are per corner; keep one per vertex (at a seam the first corner listed wins).
-        uvs = np.zeros((len(v), 2))
-        uvs[f.ravel()[::-1]] = t[ft.ravel()[::-1]]
-    return ObjMesh(v, f.astype(np.int32), uvs, topology)
+        if ft.max() >= len(t_lines):
+            raise UserError(f"{path}: a face refers to a texture coordinate (vt) that does not exist")
+        try:
+            t = np.array([ln.split()[:2] for ln in t_lines], dtype=np.float64)
+        except ValueError:
+            raise UserError(f"{path}: a vt line does not hold two numbers") from None
+        corner_uvs = t[ft]
+    return ObjMesh(v, f.astype(np.int32), corner_uvs, topology)
 
 
 def load_face_rig(folder: Path, neutral: str = "neutral.obj", targets: str = "targets/*.obj",
@@ -515,7 +527,7 @@ def load_face_rig(folder: Path, neutral: str = "neutral.obj", targets: str = "ta
     if not neutral_path.exists():
         raise UserError(f"{neutral_path}: the rig's neutral mesh is missing")
     base = read_obj(neutral_path)
-    v = base.vertices
+    v, faces = base.vertices, base.faces
     if not np.isfinite(v).all():
         raise UserError(f"{neutral_path}: NaN or infinite vertex coordinates")
     deltas = {}
@@ -544,5 +556,11 @@ def load_face_rig(folder: Path, neutral: str = "neutral.obj", targets: str = "ta
 
         albedo = cv2.cvtColor(cv2.imread(str(folder / "albedo.png")), cv2.COLOR_BGR2RGB)
     parts = np.asarray(meta["parts"]) if "parts" in meta else None
-    return FaceRig(vertices=v * scale, faces=base.faces, uvs=base.uvs, targets=deltas, landmarks=ids, albedo=albedo,
-               parts=parts, name=meta.get("name", folder.name), meta={"units_scale": scale})
+    uvs, weld = None, None
+    if base.corner_uvs is not None:
+        source, faces, uvs = split_seams(faces, base.corner_uvs, len(v))
+        if len(source) > len(v):
+            v, deltas, weld = v[source], {k: d[source] for k, d in deltas.items()}, source
+            parts = parts[source] if parts is not None else None
+    return FaceRig(vertices=v * scale, faces=faces, uvs=uvs, targets=deltas, landmarks=ids, albedo=albedo,
+                   parts=parts, name=meta.get("name", folder.name), meta={"units_scale": scale}, weld=weld)

@@ -128,9 +128,9 @@ class Mesh:
     """A triangle mesh on the GPU: fixed faces and UVs, positions and normals updated per frame."""
 
     def __init__(self, renderer: Renderer, faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray,
-                 material: Material, n_vertices: int, anisotropy: float = 16.0):
+                 material: Material, n_vertices: int, anisotropy: float = 16.0, weld: np.ndarray | None = None):
         ctx = renderer.ctx
-        self.faces = faces
+        self.faces, self.weld = faces, weld
         self.material = material
         self.vbo = ctx.buffer(reserve=n_vertices * 24)
         self.uv = ctx.buffer(uvs.astype("f4").tobytes())
@@ -148,7 +148,7 @@ class Mesh:
         self.texture.build_mipmaps()
 
     def update(self, vertices: np.ndarray) -> None:
-        normals = vertex_normals(vertices, self.faces)
+        normals = vertex_normals(vertices, self.faces, self.weld)
         self.vbo.write(np.hstack([vertices, normals]).astype("f4").tobytes())
 
 
@@ -166,8 +166,9 @@ class Renderer:
         self.fbos: dict[tuple[int, int], object] = {}
 
     def mesh(self, faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray, material: Material,
-             n_vertices: int, anisotropy: float = 16.0) -> Mesh:
-        return Mesh(self, faces, uvs, texture_rgb, material, n_vertices, anisotropy)
+             n_vertices: int, anisotropy: float = 16.0, weld: np.ndarray | None = None) -> Mesh:
+        """A mesh; `weld` (a mesh split at UV seams, stages/mesh_geometry.py) smooths its normals across the seams."""
+        return Mesh(self, faces, uvs, texture_rgb, material, n_vertices, anisotropy, weld)
 
     def _fbo(self, w: int, h: int):
         if (w, h) not in self.fbos:

@@ -156,7 +156,8 @@ def supplied_face_rig(folder: Path, spec: SuppliedFaceRig) -> FaceRig:
                for c in CONTROLS}
     albedo = np.zeros((4, 4, 3), np.uint8) + (np.asarray(spec.skin) * 255).astype(np.uint8)
     uvs = loaded.uvs if loaded.uvs is not None else np.full((len(loaded.vertices), 2), 0.5)
-    return FaceRig(loaded.vertices + offset, loaded.faces, uvs, targets, loaded.landmarks, albedo, None, loaded.name)
+    return FaceRig(loaded.vertices + offset, loaded.faces, uvs, targets, loaded.landmarks, albedo, None, loaded.name,
+                   weld=loaded.weld)
 
 
 def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: int,
@@ -178,7 +179,8 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
     board = parse_board(spec.board)
     takes = build_script(spec.script, table, rng, np.random.default_rng([seed, 1]))
     renderer = Renderer(supersample=spec.supersample)
-    head = renderer.mesh(face_rig.faces, face_rig.uvs, face_rig.albedo, Material(), len(face_rig.vertices))
+    head = renderer.mesh(face_rig.faces, face_rig.uvs, face_rig.albedo, Material(), len(face_rig.vertices),
+                         weld=face_rig.weld)
     albedo = face_rig.albedo.copy()
     gt = out / "ground_truth"
     gt.mkdir(parents=True)

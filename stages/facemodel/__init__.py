@@ -19,6 +19,7 @@ from pipeline.errors import UserError
 def run(ctx: StageContext) -> None:
     from stages.capture.face_rig import load_face_rig
     from stages.capture.session import Session
+    from stages.mesh_geometry import weld_of
 
     from .model import FaceModel, atlas, decimate, default_roi, pca_basis, transfer
     from .params import FacemodelParams
@@ -36,10 +37,14 @@ def run(ctx: StageContext) -> None:
     ctx.log.info("face rig %s: %d vertices, %d faces, %d targets", folder, len(face_rig.vertices), len(face_rig.faces),
                  len(face_rig.targets))
     x0, faces, uvs, targets, landmarks = face_rig.vertices, face_rig.faces, face_rig.uvs, face_rig.targets, face_rig.landmarks
+    weld = face_rig.weld if face_rig.weld is not None else np.arange(len(x0))
+    if face_rig.weld is not None:
+        ctx.log.info("UV seams: %d vertices split into %d", int((weld == np.arange(len(x0))).sum()), len(x0))
     if uvs is None:
         vmap, faces, uvs = atlas(x0, faces, folder / p.rig_neutral)
-        first = {int(v): i for i, v in reversed(list(enumerate(vmap)))}
-        landmarks = np.array([first[int(i)] for i in landmarks])
+        weld = weld_of(vmap)
+        kept, first = np.unique(vmap, return_index=True)
+        landmarks = first[np.searchsorted(kept, landmarks)]  # each landmark's first copy
         x0 = x0[vmap]
         targets = {k: d[vmap] for k, d in targets.items()}
         ctx.log.info("xatlas: %d vertices after seams", len(x0))
@@ -47,18 +52,18 @@ def run(ctx: StageContext) -> None:
     roi = tuple(float(v) for v in p.roi) if p.roi else default_roi(uvs, landmarks)
     if len(roi) != 4 or not (0 <= roi[0] < roi[2] <= 1 and 0 <= roi[1] < roi[3] <= 1):
         raise UserError(f"facemodel param roi {list(roi)} must be [u0, v0, u1, v1] with 0 <= u0 < u1 <= 1, 0 <= v0 < v1 <= 1")
-    model = FaceModel(x0, basis, singular, faces, uvs, landmarks, roi, list(targets))
+    model = FaceModel(x0, basis, singular, faces, uvs, landmarks, roi, list(targets), weld)
     model.save(ctx.out_dir / "model.npz")
     if (folder / "albedo.png").exists():
         shutil.copyfile(folder / "albedo.png", ctx.out_dir / "albedo.png")
     k = basis.shape[0]
-    ctx.metrics.update({"vertices": len(x0), "faces": len(faces), "targets": len(targets), "components": k,
+    ctx.metrics.update({"vertices": len(x0), "seam_copies": int((weld != np.arange(len(x0))).sum()),
+                        "faces": len(faces), "targets": len(targets), "components": k,
                         "explained_variance": float(model.explained[k - 1])})
     if 0 < p.reduce_faces < len(faces):
-        verts_r, faces_r = decimate(x0, faces, p.reduce_faces)
-        idx = transfer(x0, verts_r)
+        idx, verts_r, faces_r = decimate(x0, faces, p.reduce_faces)
         reduced = FaceModel(x0[idx], basis[:, idx], singular, faces_r, uvs[idx],
-                            transfer(x0[idx], x0[landmarks]), roi, list(targets))
+                            transfer(x0[idx], x0[landmarks]), roi, list(targets), weld_of(weld[idx]))
         reduced.save(ctx.out_dir / "reduced.npz")
         ctx.metrics["reduced_faces"] = len(faces_r)
         ctx.metrics["reduced_transfer_err_mm"] = float(np.linalg.norm(x0[idx] - verts_r, axis=1).max() * 1000)

@@ -27,6 +27,12 @@ class FaceModel:
     landmarks: np.ndarray  # (68,)
     roi: tuple[float, float, float, float]  # u0, v0, u1, v1
     target_names: list[str]
+    weld: np.ndarray  # (N,) each vertex's geometric vertex: itself, or the first copy where UV seams split it
+
+    @property
+    def welded_faces(self) -> np.ndarray:
+        """faces (F, 3) on geometric vertices: triangles on the two sides of a UV seam share its edge here."""
+        return self.weld[self.faces]
 
     @property
     def explained(self) -> np.ndarray:
@@ -41,13 +47,14 @@ class FaceModel:
 
     def save(self, path: Path) -> None:
         np.savez(path, x0=self.x0, basis=self.basis, singular_values=self.singular_values, faces=self.faces,
-                 uvs=self.uvs, landmarks=self.landmarks, roi=np.array(self.roi), target_names=np.array(self.target_names))
+                 uvs=self.uvs, landmarks=self.landmarks, roi=np.array(self.roi), target_names=np.array(self.target_names),
+                 weld=self.weld)
 
     @classmethod
     def load(cls, path: Path) -> FaceModel:
         with np.load(path) as d:
             return cls(d["x0"], d["basis"], d["singular_values"], d["faces"], d["uvs"], d["landmarks"],
-                       tuple(float(v) for v in d["roi"]), [str(n) for n in d["target_names"]])
+                       tuple(float(v) for v in d["roi"]), [str(n) for n in d["target_names"]], d["weld"])
 
 
 def pca_basis(targets: dict[str, np.ndarray], components: int) -> tuple[np.ndarray, np.ndarray]:
@@ -82,16 +89,24 @@ def atlas(vertices: np.ndarray, faces: np.ndarray, source: Path) -> tuple[np.nda
     return vmapping.astype(np.int64), indices.astype(np.int32), uvs.astype(np.float64)
 
 
-def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray]:
-    """A reduced mesh by quadric edge collapse (pymeshlab)."""
+def decimate(vertices: np.ndarray, faces: np.ndarray, target_faces: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A reduced mesh by quadric edge collapse (pymeshlab): (the kept vertices' ids (n,), their positions as
+    pymeshlab returns them (n, 3), faces (f, 3) on them).
+
+    Without optimal placement every kept vertex is one of the mesh's; its id travels through the collapse as the
+    vertex quality, so copies split at a UV seam (equal positions, different UVs) are told apart. A seam is a
+    boundary of the split mesh, and boundaries are kept.
+    """
     import pymeshlab
 
     ms = pymeshlab.MeshSet()
-    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces,
+                               v_scalar_array=np.arange(len(vertices), dtype=np.float64)))
     ms.meshing_decimation_quadric_edge_collapse(targetfacenum=int(target_faces), preservenormal=True,
                                                 preserveboundary=True, optimalplacement=False)
     m = ms.current_mesh()
-    return m.vertex_matrix().astype(np.float64), m.face_matrix().astype(np.int32)
+    return (np.rint(m.vertex_scalar_array()).astype(np.int64), m.vertex_matrix().astype(np.float64),
+            m.face_matrix().astype(np.int32))
 
 
 def transfer(full: np.ndarray, reduced: np.ndarray) -> np.ndarray:

@@ -80,7 +80,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
             ctx.progress.advance(done - ctx.progress.done)
 
         started = time.perf_counter()
-        result = extract_take(cameras, model.x0, model.basis, model.faces, texmap, track.pose, track.b, track.tracked,
+        result = extract_take(cameras, model.x0, model.basis, model.welded_faces, texmap, track.pose, track.b, track.tracked,
                               images_at, p, write, heldout, renderer, eyes, progress)
         history = result.selection.history
         width = max((len(h) for h in history), default=0)

@@ -76,7 +76,9 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
     write(t, texture, filled, labels) receives each frame's texture
     (size, size, 3) float32, its filled mask and its triangle labels. Untracked frames get no texture.
     heldout: the camera left out of the held-out check on the first eval_frames frames; render(camera, world,
-    texture, filled) -> (image, mask): the textured mesh in a camera."""
+    texture, filled) -> (image, mask): the textured mesh in a camera. faces are on geometric vertices
+    (FaceModel.welded_faces), so the smoothness term, the vertex normals and the levelling cross UV seams; texmap
+    comes from the UV-split faces, in the same face order."""
     import time
 
     frames = np.flatnonzero(tracked)

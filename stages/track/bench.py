@@ -67,7 +67,7 @@ def track_benchmarks() -> list[Result]:
             frames = np.arange(min(int(os.environ.get("FACESTUDIO_BENCH_TRACK_FRAMES", FRAMES)), session.takes[take]))
             lm = LandmarksArtifact.load(folder["landmarks"]).take(take)
             gray = [[_grey_frame(folder["capture"], take, cam, f) for cam in session.cameras] for f in frames]
-            samples = sample_vertices(model.basis, spread, p.image_samples)
+            samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld)
             truth = ground_truth(folder["capture"])
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
@@ -75,7 +75,7 @@ def track_benchmarks() -> list[Result]:
                 for objective in ("landmarks", "full"):
                     image = None
                     if objective == "full":
-                        image = ImageTerm([[g[i] for i in pick] for g in gray], model.faces, samples, p.image_weight,
+                        image = ImageTerm([[g[i] for i in pick] for g in gray], model.welded_faces, samples, p.image_weight,
                                           p.image_sigma, p.image_huber, tuple(p.image_blur_px), p.image_rounds,
                                           p.image_tolerance)
                     t0 = time.perf_counter()

@@ -33,11 +33,16 @@ def image_planes(gray: np.ndarray, sigma: float) -> np.ndarray:
     return np.dstack([image, dx, dy]).astype(np.float64)
 
 
-def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction: float = 0.1) -> np.ndarray:
+def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction: float = 0.1,
+                    weld: np.ndarray | None = None) -> np.ndarray:
     """Vertex ids whose deformation (each component at one standard deviation) reaches `fraction` of the
-    largest: the surface the weights move, where E_img decides them; at most `count`, evenly drawn."""
+    largest: the surface the weights move, where E_img decides them; at most `count`, evenly drawn. With `weld`
+    (a mesh split at UV seams) only geometric vertices, where normals on the welded faces are summed."""
     motion = np.sqrt(np.einsum("k,knj->n", spread**2, basis**2))
-    ids = np.flatnonzero(motion >= fraction * motion.max())
+    keep = motion >= fraction * motion.max()
+    if weld is not None:
+        keep &= weld == np.arange(len(weld))
+    ids = np.flatnonzero(keep)
     if len(ids) > count:
         ids = ids[np.linspace(0, len(ids) - 1, count).round().astype(np.int64)]
     return ids
@@ -63,7 +68,8 @@ class PhotometricTerm:
         self.planes = [None if g is None else image_planes(g, blur_px) for g in self.gray]
 
     def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
-        """Which camera sees which sample on the posed mesh world (N, 3); a sample counts where two or more do."""
+        """Which camera sees which sample on the posed mesh world (N, 3) with faces on its geometric vertices
+        (FaceModel.welded_faces: no crease in the normals at a UV seam); a sample counts where two or more do."""
         normals = vertex_normals(world, faces)[self.samples]
         points = world[self.samples]
         w = np.zeros((len(self.cameras), len(self.samples)))

@@ -170,7 +170,7 @@ class ImageTerm:
     """E_img's configuration for a run of frames: the images, the mesh, the samples and the weights."""
 
     gray: list[list[np.ndarray | None]]  # per frame, per camera (H, W) uint8 (None: missing)
-    faces: np.ndarray  # (F, 3) of the model
+    faces: np.ndarray  # (F, 3) of the model, on its geometric vertices (FaceModel.welded_faces)
     samples: np.ndarray  # (P,) vertex ids (photometric.sample_vertices)
     weight: float
     sigma: float
