@@ -4,6 +4,7 @@ crosses them (vertex normals, the texture's triangle adjacency)."""
 from __future__ import annotations
 
 import numpy as np
+from conftest import shared_dataset
 
 from stages.capture.face_rig import FaceRig, load_face_rig, read_obj, write_face_rig
 from stages.mesh_geometry import split_seams, vertex_normals, weld_of
@@ -83,3 +84,16 @@ def test_normals_and_adjacency_cross_the_seam_through_the_weld():
     # the texture's smoothness pairs: 12 triangle pairs around the closed band, 11 when the seam cuts one
     assert len(adjacency(source[split])[0]) == 2 * COLUMNS
     assert len(adjacency(split)[0]) == 2 * COLUMNS - 1
+
+
+def test_mediapipe_face_mesh_has_uv_indices_apart_from_vertex_indices_and_no_seam():
+    """MediaPipe's canonical face: in every face the vt index differs from the v index, but each vertex has one UV
+    (the dataset's README): no copies, and each vertex's UV is its own vt line, not the one of its number."""
+    path = shared_dataset("mediapipe-canonical-face") / "canonical_face_model.obj"
+    obj = read_obj(path)
+    source, faces, uvs = split_seams(obj.faces, obj.corner_uvs, len(obj.vertices))
+    assert len(source) == len(obj.vertices) == 468
+    np.testing.assert_array_equal(faces, obj.faces)
+    np.testing.assert_array_equal(uvs[faces], obj.corner_uvs)
+    vt = np.array([ln.split()[1:3] for ln in path.read_text().splitlines() if ln.startswith("vt ")], float)
+    assert (np.abs(uvs - vt).max(axis=1) > 1e-3).mean() > 0.9  # reading vt i as vertex i's UV would scramble them
