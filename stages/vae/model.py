@@ -33,7 +33,7 @@ class VAEConfig:
     latent: int = 128
     width: int = 32  # channels of the first conv layer; doubles per downsampling, capped at 8*width
     l1_weight: float = 1.0
-    adversarial_weight: float = 0.01
+    adversarial_weight: float = 0.05
     geometry_weight: float = 1.0
     kl_weight: float = 1e-4
     adversarial: bool = True

@@ -12,7 +12,7 @@ class VAEParams(BaseModel):
     latent: int = Field(128, ge=2, description="latent size (the paper: 1024)")
     width: int = Field(32, ge=4, description="channels of the first convolution; doubled per halving, at most 8x")
     l1_weight: float = Field(1.0, ge=0, description="L1 texture loss")
-    adversarial_weight: float = Field(0.01, ge=0, description="adversarial texture loss (the generator's side)")
+    adversarial_weight: float = Field(0.05, ge=0, description="adversarial texture loss (the generator's side; vae.md)")
     geometry_weight: float = Field(1.0, ge=0, description="MSE of the normalised PCA weights")
     kl_weight: float = Field(1e-4, ge=0, description="KL divergence to the unit Gaussian prior")
     adversarial: bool = Field(True, description="train the texture discriminator alongside (false: L1 + MSE + KL only)")
