@@ -78,7 +78,7 @@ stages:
       capture: ["landmarks/**"]
     sources:
       recording: {include: ["landmarks/**"], optional: true}
-    params_model: stages.landmarks.params:PredictorParams
+    params_model: stages.landmark_predictor.params:PredictorParams
     checks:
       - {check: "heldout_nme_io < 0.05", severity: warn, optional: true}
   landmarks:

@@ -113,6 +113,22 @@ def test_editing_a_module_two_imports_deep_changes_the_stage(project_copy):
     assert {n for n in stages if after[n] != _versions(stages)[n]} == {"track", "texture", "vae", "animation", "preview"}
 
 
+def test_editing_the_landmarks_stage_leaves_the_predictor_it_reads(project_copy):
+    """The dlib wrappers and the predictor's params live in landmark_predictor: an edit of the landmarks stage's glue
+    does not retrain the predictor (before, the predictor's closure held stages/landmarks/__init__.py). track loads
+    that package on the way to LandmarksArtifact, so it counts the file too."""
+    root, stages = project_copy
+    before = _versions(stages)
+    with open(root / "stages" / "landmarks" / "__init__.py", "a") as f:
+        f.write("\n# edited\n")
+    after = _versions(stages)
+    assert {n for n in stages if before[n] != after[n]} == {"landmarks", "track"}
+    with open(root / "stages" / "landmark_predictor" / "ert.py", "a") as f:
+        f.write("\n# edited\n")
+    # the dlib wrappers: the predictor, the stage, and track (LandmarksArtifact reads multiview's FrameLandmarks)
+    assert {n for n in stages if after[n] != _versions(stages)[n]} == {"landmark_predictor", "landmarks", "track"}
+
+
 def test_editing_a_module_no_stage_imports_changes_nothing(project_copy):
     root, stages = project_copy
     before = _versions(stages)

@@ -19,10 +19,10 @@ def run(ctx: StageContext) -> None:
 
     from pipeline.errors import UserError
     from stages.landmark_files import check_inside, read_annotation_folder
-    from stages.landmarks.ert import BoxConvention, train_actor_predictor
-    from stages.landmarks.params import PredictorParams
 
+    from .ert import BoxConvention, train_actor_predictor
     from .model import ACTOR_FILE, TrainedPredictor, frame_id, heldout_split
+    from .params import PredictorParams
     from .report import write_report
 
     p = PredictorParams.model_validate(ctx.params)

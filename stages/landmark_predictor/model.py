@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stages.landmarks.ert import BoxConvention, Predictor
+from .ert import BoxConvention, Predictor
 
 INDEX = "predictor.json"
 ACTOR_FILE = "actor.dat"

@@ -37,9 +37,9 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from pipeline.errors import UserError
     from stages.capture.session import Session
     from stages.ground_truth import ground_truth
+    from stages.landmark_predictor.ert import FaceDetector, Predictor
     from stages.landmark_predictor.model import TrainedPredictor
 
-    from .ert import FaceDetector, Predictor
     from .multiview import locate_landmarks
     from .params import LandmarksParams
     from .scoring import score_against_truth

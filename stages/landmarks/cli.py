@@ -17,7 +17,8 @@ from pipeline.errors import UserError
 def landmarks_images(args: argparse.Namespace) -> int:
     import cv2
 
-    from .ert import BoxConvention, FaceDetector, Predictor
+    from stages.landmark_predictor.ert import BoxConvention, FaceDetector, Predictor
+
     from .multiview import faces_in_image
 
     bootstrap = Predictor.pretrained()

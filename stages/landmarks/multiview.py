@@ -23,8 +23,7 @@ import numpy as np
 
 from calibration.camera import Camera
 from calibration.triangulate import triangulate
-
-from .ert import N_POINTS, FaceDetector, Predictor
+from stages.landmark_predictor.ert import N_POINTS, FaceDetector, Predictor
 
 BOX_SOURCES = ("none", "hog", "previous", "projected")
 MIN_POINTS_TO_FOLLOW = 20  # triangulated landmarks a frame needs for its head to give the next frame's boxes

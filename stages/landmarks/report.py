@@ -7,8 +7,8 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.context import StageContext
+from stages.landmark_predictor.ert import GROUPS
 
-from .ert import GROUPS
 from .multiview import BOX_SOURCES, FrameLandmarks
 from .params import LandmarksParams
 from .scoring import nme_by_camera_and_group

@@ -11,9 +11,9 @@ import numpy as np
 
 from calibration.camera import Camera
 from pipeline.context import ChunkResult, chunks_by_group
+from stages.landmark_predictor.ert import Predictor, nme_io
 
 from .artifact import ARRAYS, concatenate
-from .ert import Predictor, nme_io
 from .multiview import FrameLandmarks, boxes_from_projection, project_all
 
 EXTRAS = ("frames", "nme_points", "nme_pretrained", "nme_triangulated", "scored")
