@@ -166,7 +166,7 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
 
     With `rig_folder` (the face rig of the dataset's `actor_rig` source, and spec.face_rig) the actor is
     that face rig; it is not copied into the recording, since the dataset already holds it."""
-    from .recording import write_video
+    from .recording import PNG_PARAMS, write_video
 
     rng = np.random.default_rng(seed)
     if spec.face_rig is not None:
@@ -228,7 +228,7 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
     for n, cam, img in board_captures(spec, cameras, renderer, T_world_board, seed):
         target = out / "calib" / cam.id / f"{n:03d}.png"
         target.parent.mkdir(parents=True, exist_ok=True)
-        write_image(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        write_image(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), PNG_PARAMS)
         tick("board")
     (gt / "board_poses.json").write_text(json.dumps({"board": board.text, "poses": [T.tolist() for T in T_world_board]}))
     session = {"actor": spec.actor, "fps": spec.script.fps, "units": "m", "cameras": [c.id for c in cameras],
