@@ -181,6 +181,8 @@ stages:
       - {check: "rmse_test <= 0.35", severity: warn}
       - {check: "rmse_test < rmse_test_current_only", severity: warn, optional: true}
       - {check: "mouth_err_mm_test < mouth_err_mm_test_current_only", severity: warn, optional: true}
+      - {check: "rmse_test_splits < rmse_test_current_only_splits", severity: warn, optional: true}
+      - {check: "mouth_err_mm_test_splits < mouth_err_mm_test_current_only_splits", severity: warn, optional: true}
   preview:
     run: stages.preview:run
     description: >-

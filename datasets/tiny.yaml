@@ -31,6 +31,8 @@ params:
     epochs: 20
     block_frames: 10
     heldout_every: 4
+  animation:
+    splits: 2  # the stage's split and one more: the plumbing of the split means (the demo: 5)
   preview:  # one word, one style pair, a short viewer take: the test checks the plumbing, the demo the figures
     texts: [Italien]
     turntable_deg: 0

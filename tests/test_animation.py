@@ -14,6 +14,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+import yaml
+from conftest import REPO, facestudio
 
 from pipeline.checks import CheckSpec, evaluate
 from stages.animation.data import LatentNormalisation, Script, assemble, label_script, padded_segments, split_sequences, steps
@@ -239,3 +241,23 @@ def test_tiny_preset_animation_end_to_end(tiny):
     blocks = json.loads((folder / "report" / "report.json").read_text())["blocks"]
     assert {"curves.png", "trajectories.png", "strip.png", "styles.png", "style_grid.png"} <= \
         {b["file"] for b in blocks if b["kind"] == "image"}
+
+
+def test_split_means_are_those_of_runs_with_the_next_seeds(tiny_copy, tmp_path):
+    """tiny scores 2 splits (seeds 0 and 1): its `*_splits` figures are the means of its own figures and of a run of the
+    stage with seed 1 and one split (the same training, the same decoding, in another work folder)."""
+    first = json.loads((tiny_copy.artifact("animation") / "manifest.json").read_text())["metrics"]
+    assert first["splits"] == 2
+    spec = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
+    spec["dag"] = str(REPO / "dag.yaml")
+    spec["params"]["animation"] = {"seed": 1, "splits": 1}
+    path = tmp_path / "seed1.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    summary = json.loads(facestudio("run", "--dataset", str(path), "--store", str(tiny_copy.store), "--until", "animation",
+                                    "--json").stdout)
+    assert summary["stages"]["vae"]["state"] == "cached" and summary["stages"]["animation"]["state"] == "ran"
+    second = json.loads((tiny_copy.store / "animation" / summary["stages"]["animation"]["key"] / "manifest.json")
+                        .read_text())["metrics"]
+    assert second["splits"] == 1 and second["rmse_test_splits"] == second["rmse_test"]
+    for name in ("rmse_test", "rmse_test_current_only", "mouth_err_mm_test", "mouth_err_mm_test_current_only"):
+        assert first[f"{name}_splits"] == pytest.approx((first[name] + second[name]) / 2, rel=1e-9, abs=1e-12), name

@@ -25,17 +25,17 @@ def run(ctx: StageContext) -> None:
     from pipeline.errors import UserError
     from stages.annotations.artifact import LabelledTakes
     from stages.facemodel.model import FaceModel
-    from stages.learning.trainer import TrainConfig, train
     from stages.track.artifact import TrackArtifact
     from stages.vae.artifact import VAEArtifact
 
     from .artifact import write_index
-    from .data import LatentNormalisation, assemble, split_sequences, steps
-    from .decode import decode_labels, decode_script
-    from .model import AnimationConfig, AnimationTask, losses
+    from .data import LatentNormalisation, assemble, split_sequences
+    from .decode import decode_labels
+    from .model import losses
     from .params import AnimationParams
     from .report import write_report
     from .scores import mouth_error_mm, rmse
+    from .training import train_split
 
     p = AnimationParams.model_validate(ctx.params)
     labelled = LabelledTakes.load(ctx.inputs["annotations"].path)
@@ -61,62 +61,40 @@ def run(ctx: StageContext) -> None:
     test = split_sequences(corpus.kinds, [set(s.label.tolist()) for s in corpus.scripts], p.test_fraction, p.seed)
     if not test.any():
         raise UserError(f"animation: the test split is empty: {len(corpus.ids)} sequences, no kind has two to split")
-    train_idx, test_idx = np.flatnonzero(~test), np.flatnonzero(test)
-    norm = LatentNormalisation.fit(np.concatenate([corpus.latents[i] for i in train_idx]))
-    zn = [norm.apply(z) for z in corpus.latents]
-    style_of = np.full(len(corpus.ids), -1)
-    style_of[train_idx] = np.arange(len(train_idx))
-
-    def tensors(idx: np.ndarray) -> tuple[torch.Tensor, ...]:
-        s = steps([corpus.scripts[i] for i in idx], [zn[i] for i in idx], [int(style_of[i]) for i in idx])
-        return tuple(torch.from_numpy(a) for a in (s.z, s.timestamp, s.label, s.next_label, s.style, s.target_z,
-                                                   s.target_timestamp))
-
-    train_data, test_data = tensors(train_idx), tensors(test_idx)
-    cfg = TrainConfig(epochs=p.epochs, batch_size=p.batch_size, learning_rate=p.learning_rate, lr_decay=p.lr_decay,
-                      drop_last=True, seed=p.seed, patience=p.patience, threads=p.threads, device="cpu")
     runs = ["next", "current"] if p.ablation else ["next"]
     progress = ctx.progress.start(p.epochs * len(runs), "train")
-    results, seconds = {}, {}
-    for i, context in enumerate(runs):
-        config = AnimationConfig(latent=lat.mu.shape[1], labels=len(labels), styles=len(train_idx), feature=p.feature,
-                                 label_embedding=p.label_embedding, style_dim=p.style_dim, style_weight=p.style_weight,
-                                 timestamp_weight=p.timestamp_weight, context=context, input_noise=p.input_noise)
 
-        def on_epoch(epoch: int, epochs: int, losses: dict[str, float], offset: int = i * p.epochs,
-                     name: str = context) -> None:
-            progress.description = f"train ({name}) test z_rmse {losses['val_z_rmse_b']:.3f}"
-            progress.advance(offset + epoch - progress.done)
+    def on_epoch(context: str, epoch: int, epochs: int, figures: dict[str, float]) -> None:
+        progress.description = f"train ({context}) test z_rmse {figures['val_z_rmse_b']:.3f}"
+        progress.advance(runs.index(context) * p.epochs + epoch - progress.done)
 
-        started = time.perf_counter()
-        results[context] = train(AnimationTask(config), train_data, test_data, cfg, ctx.work_dir / context,
-                                 log=ctx.log.info, progress=on_epoch)
-        seconds[context] = time.perf_counter() - started
-        if results[context].stopped == "diverged":
-            raise UserError(f"animation: training ({context}) diverged; see the log")
-    net = results["next"].models["animation"]
-    styles = net.styles.weight.detach().numpy()
-
-    def decoded(model, idx: np.ndarray, own_style: bool) -> list[np.ndarray]:
-        """Latents decoded with the true timing; training sequences with their learned style where own_style."""
-        return [decode_script(model, corpus.scripts[i], styles[style_of[i]] if own_style and style_of[i] >= 0 else None).z
-                for i in idx]
+    split = train_split(corpus, test, p, len(labels), p.seed, ctx.work_dir, log=ctx.log.info, progress=on_epoch)
+    norm, zn, style_of, results, seconds = split.norm, split.zn, split.style_of, split.results, split.seconds
+    train_idx, test_idx, train_data, test_data = split.train_idx, split.test_idx, split.train_data, split.test_data
+    net = split.network()
+    styles = split.styles()
 
     def onestep_rmse(model, data: tuple[torch.Tensor, ...]) -> float:
         with torch.no_grad():
             return float(losses(model.config, model.eval(), data)["z_rmse_b"])
 
-    def weights_of(z_list: list[np.ndarray]) -> list[np.ndarray]:
+    def weights_of(z_list: list[np.ndarray], norm: LatentNormalisation = norm) -> list[np.ndarray]:
         return [vae.decode(norm.invert(z))[1] for z in z_list]
 
+    weights_tracked: dict[str, np.ndarray] = {}
+
+    def tracked_weights(idx: np.ndarray) -> list[np.ndarray]:
+        for take in {corpus.takes[i] for i in idx} - set(weights_tracked):
+            weights_tracked[take] = track.take(take).b
+        return [weights_tracked[corpus.takes[i]][corpus.scripts[i].frames] for i in idx]
+
     truth_test = [zn[i] for i in test_idx]
-    weights_tracked = {t: track.take(t).b for t in {corpus.takes[i] for i in test_idx}}
-    tracked = [weights_tracked[corpus.takes[i]][corpus.scripts[i].frames] for i in test_idx]
-    predicted = {c: decoded(results[c].models["animation"], test_idx, False) for c in runs}
+    tracked = tracked_weights(test_idx)
+    predicted = {c: split.decoded(corpus, test_idx, c) for c in runs}
     metrics = {
         "sequences": len(corpus.ids), "sequences_test": int(test.sum()), "steps_train": len(train_data[0]),
         "steps_test": len(test_data[0]), "skipped": len(corpus.skipped),
-        "rmse_train": rmse(decoded(net, train_idx, True), [zn[i] for i in train_idx]),
+        "rmse_train": rmse(split.decoded(corpus, train_idx, own_style=True), [zn[i] for i in train_idx]),
         "rmse_test": rmse(predicted["next"], truth_test),
         "rmse_test_onestep": onestep_rmse(net, test_data),
         "mouth_err_mm_test": mouth_error_mm(face.x0, face.basis, face.landmarks, weights_of(predicted["next"]), tracked),
@@ -132,6 +110,7 @@ def run(ctx: StageContext) -> None:
             "mouth_err_mm_test_current_only": mouth_error_mm(face.x0, face.basis, face.landmarks,
                                                              weights_of(predicted["current"]), tracked),
             "train_seconds_current_only": seconds["current"]})
+    metrics.update(_other_splits(corpus, p, len(labels), ctx, metrics, face, tracked_weights, vae))
     # the network's own timing against the annotation's, on the held-out sequences
     true_durations, free_durations = [], []
     started, steps_run = time.perf_counter(), 0
@@ -153,3 +132,34 @@ def run(ctx: StageContext) -> None:
                 {corpus.ids[i]: styles[style_of[i]].tolist() for i in train_idx}, [corpus.ids[i] for i in test_idx],
                 results["next"], results.get("current"))
     write_report(ctx, p, corpus, zn, test, predicted, results, vae, norm, labels, styles, style_of)
+
+
+def _other_splits(corpus, p, n_labels: int, ctx: StageContext, first: dict, face, tracked_weights, vae) -> dict:
+    """The test figures over `p.splits` seeded splits (seed, seed + 1, ...; the first is the stage's own): their means
+    (`*_splits`; each split's in the log), so that "the network beats the ablation" is not one draw of 7 sequences."""
+    import numpy as np
+
+    from .data import split_sequences
+    from .scores import mouth_error_mm, rmse
+    from .training import train_split
+
+    names = ["rmse_test", "mouth_err_mm_test"] + (["rmse_test_current_only", "mouth_err_mm_test_current_only"]
+                                                   if p.ablation else [])
+    per_split = {n: [first[n]] for n in names}
+    progress = ctx.progress.start(p.splits - 1, "other test splits")
+    for k in range(1, p.splits):
+        seed = p.seed + k
+        test = split_sequences(corpus.kinds, [set(s.label.tolist()) for s in corpus.scripts], p.test_fraction, seed)
+        ctx.log.info("split %d of %d (seed %d): %d held-out sequences", k + 1, p.splits, seed, int(test.sum()))
+        run = train_split(corpus, test, p, n_labels, seed, ctx.work_dir / f"split{k}", log=ctx.log.info)
+        idx = run.test_idx
+        truth, tracked = [run.zn[i] for i in idx], tracked_weights(idx)
+        for context, suffix in [("next", "")] + ([("current", "_current_only")] if p.ablation else []):
+            z = run.decoded(corpus, idx, context)
+            per_split["rmse_test" + suffix].append(rmse(z, truth))
+            per_split["mouth_err_mm_test" + suffix].append(mouth_error_mm(
+                face.x0, face.basis, face.landmarks, [vae.decode(run.norm.invert(zi))[1] for zi in z], tracked))
+        progress.advance(1)
+    for name, values in per_split.items():
+        ctx.log.info("%s on each split: %s", name, " ".join(f"{v:.3f}" for v in values))
+    return {"splits": p.splits, **{f"{name}_splits": float(np.mean(values)) for name, values in per_split.items()}}

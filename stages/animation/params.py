@@ -17,6 +17,8 @@ class AnimationParams(BaseModel):
     rest_label: str = Field("<idle>", description="the label of the unannotated rest around a sequence (a label of the table)")
     context_frames: int = Field(6, ge=0, description="rest frames before and after each sequence that it trains on")
     test_fraction: float = Field(0.25, gt=0, lt=1, description="whole sequences held out for the test, per kind")
+    splits: int = Field(5, ge=1, description="seeded test splits trained and scored (seed, seed + 1, ...): the means "
+                        "over them beside the first's figures; the artifact's network is the first's")
     epochs: int = Field(175, ge=1, description="epochs at most (the paper: about 175)")
     batch_size: int = Field(32, ge=2, description="the paper: 32")
     learning_rate: float = Field(0.005, gt=0, description="Adam's initial learning rate (the paper: 0.005)")
