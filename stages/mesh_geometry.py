@@ -38,6 +38,11 @@ def weld_of(source: np.ndarray) -> np.ndarray:
     return first[inverse.ravel()]
 
 
+def geometric_vertices(weld: np.ndarray) -> np.ndarray:
+    """(N,) bool: the vertices that are their own geometric vertex (not a copy split off at a UV seam)."""
+    return weld == np.arange(len(weld))
+
+
 def split_seams(faces: np.ndarray, corner_uvs: np.ndarray, n_vertices: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One vertex per distinct (vertex, UV) pair of the corners: (source (M,), faces (F, 3), uvs (M, 2)).

@@ -29,12 +29,12 @@ def run(ctx: StageContext) -> None:
     from stages.vae.artifact import VAEArtifact
 
     from .artifact import write_index
-    from .data import LatentNormalisation, assemble, split_sequences
+    from .data import assemble, split_sequences
     from .decode import decode_labels
     from .model import losses
     from .params import AnimationParams
     from .report import write_report
-    from .scores import mouth_error_mm, rmse
+    from .scores import mouth_error_mm, rmse, test_figures
     from .training import train_split
 
     p = AnimationParams.model_validate(ctx.params)
@@ -78,8 +78,9 @@ def run(ctx: StageContext) -> None:
         with torch.no_grad():
             return float(losses(model.config, model.eval(), data)["z_rmse_b"])
 
-    def weights_of(z_list: list[np.ndarray], norm: LatentNormalisation = norm) -> list[np.ndarray]:
-        return [vae.decode(norm.invert(z))[1] for z in z_list]
+    def weights_of(z: np.ndarray) -> np.ndarray:
+        """One sequence's PCA weights (T, K) from its normalised latents."""
+        return vae.decode(norm.invert(z))[1]
 
     weights_tracked: dict[str, np.ndarray] = {}
 
@@ -95,21 +96,17 @@ def run(ctx: StageContext) -> None:
         "sequences": len(corpus.ids), "sequences_test": int(test.sum()), "steps_train": len(train_data[0]),
         "steps_test": len(test_data[0]), "skipped": len(corpus.skipped),
         "rmse_train": rmse(split.decoded(corpus, train_idx, own_style=True), [zn[i] for i in train_idx]),
-        "rmse_test": rmse(predicted["next"], truth_test),
+        **test_figures(predicted, truth_test, weights_of, tracked, face.x0, face.basis, face.landmarks),
         "rmse_test_onestep": onestep_rmse(net, test_data),
-        "mouth_err_mm_test": mouth_error_mm(face.x0, face.basis, face.landmarks, weights_of(predicted["next"]), tracked),
-        "mouth_err_mm_test_vae": mouth_error_mm(face.x0, face.basis, face.landmarks, weights_of(truth_test), tracked),
+        "mouth_err_mm_test_vae": mouth_error_mm(face.x0, face.basis, face.landmarks, [weights_of(z) for z in truth_test],
+                                                tracked),
         "epochs": len(results["next"].history), "best_epoch": results["next"].best_epoch,
         "train_seconds": seconds["next"],
     }
     if p.ablation:
         alone = results["current"].models["animation"]
-        metrics.update({
-            "rmse_test_current_only": rmse(predicted["current"], truth_test),
-            "rmse_test_onestep_current_only": onestep_rmse(alone, test_data),
-            "mouth_err_mm_test_current_only": mouth_error_mm(face.x0, face.basis, face.landmarks,
-                                                             weights_of(predicted["current"]), tracked),
-            "train_seconds_current_only": seconds["current"]})
+        metrics.update({"rmse_test_onestep_current_only": onestep_rmse(alone, test_data),
+                        "train_seconds_current_only": seconds["current"]})
     metrics.update(_other_splits(corpus, p, len(labels), ctx, metrics, face, tracked_weights, vae))
     # the network's own timing against the annotation's, on the held-out sequences
     true_durations, free_durations = [], []
@@ -140,12 +137,12 @@ def _other_splits(corpus, p, n_labels: int, ctx: StageContext, first: dict, face
     import numpy as np
 
     from .data import split_sequences
-    from .scores import mouth_error_mm, rmse
+    from .scores import CONTEXT_SUFFIX, test_figures
     from .training import train_split
 
-    names = ["rmse_test", "mouth_err_mm_test"] + (["rmse_test_current_only", "mouth_err_mm_test_current_only"]
-                                                   if p.ablation else [])
-    per_split = {n: [first[n]] for n in names}
+    runs = ["next", "current"] if p.ablation else ["next"]
+    per_split = {f"{name}{CONTEXT_SUFFIX[c]}": [first[f"{name}{CONTEXT_SUFFIX[c]}"]]
+                 for c in runs for name in ("rmse_test", "mouth_err_mm_test")}
     progress = ctx.progress.start(p.splits - 1, "other test splits")
     for k in range(1, p.splits):
         seed = p.seed + k
@@ -153,12 +150,11 @@ def _other_splits(corpus, p, n_labels: int, ctx: StageContext, first: dict, face
         ctx.log.info("split %d of %d (seed %d): %d held-out sequences", k + 1, p.splits, seed, int(test.sum()))
         run = train_split(corpus, test, p, n_labels, seed, ctx.work_dir / f"split{k}", log=ctx.log.info)
         idx = run.test_idx
-        truth, tracked = [run.zn[i] for i in idx], tracked_weights(idx)
-        for context, suffix in [("next", "")] + ([("current", "_current_only")] if p.ablation else []):
-            z = run.decoded(corpus, idx, context)
-            per_split["rmse_test" + suffix].append(rmse(z, truth))
-            per_split["mouth_err_mm_test" + suffix].append(mouth_error_mm(
-                face.x0, face.basis, face.landmarks, [vae.decode(run.norm.invert(zi))[1] for zi in z], tracked))
+        figures = test_figures({c: run.decoded(corpus, idx, c) for c in runs}, [run.zn[i] for i in idx],
+                               lambda z, norm=run.norm: vae.decode(norm.invert(z))[1], tracked_weights(idx),
+                               face.x0, face.basis, face.landmarks)
+        for name, value in figures.items():
+            per_split[name].append(value)
         progress.advance(1)
     for name, values in per_split.items():
         ctx.log.info("%s on each split: %s", name, " ".join(f"{v:.3f}" for v in values))

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from stages.facemodel.posing import deformed
@@ -26,3 +28,19 @@ def mouth_error_mm(x0: np.ndarray, basis: np.ndarray, landmarks: np.ndarray, b: 
     pred = mouth_points(x0, basis, landmarks, np.concatenate([q[1:] for q in b]))
     true = mouth_points(x0, basis, landmarks, np.concatenate([q[1:] for q in b_true]))
     return float(1000 * np.linalg.norm(pred - true, axis=2).mean())
+
+
+CONTEXT_SUFFIX = {"next": "", "current": "_current_only"}  # the network, the current-label-only ablation
+
+
+def test_figures(predicted: dict[str, list[np.ndarray]], truth: list[np.ndarray], to_weights: Callable[[np.ndarray], np.ndarray],
+                 tracked: list[np.ndarray], x0: np.ndarray, basis: np.ndarray, landmarks: np.ndarray) -> dict[str, float]:
+    """`rmse_test` and `mouth_err_mm_test` (with `_current_only` for the ablation) of the held-out sequences decoded
+    per network (predicted: "next" / "current" -> normalised latents), against their latents (truth) and at the mouth
+    against the tracked weights; to_weights turns one sequence's normalised latents into PCA weights."""
+    out = {}
+    for context, z in predicted.items():
+        suffix = CONTEXT_SUFFIX[context]
+        out["rmse_test" + suffix] = rmse(z, truth)
+        out["mouth_err_mm_test" + suffix] = mouth_error_mm(x0, basis, landmarks, [to_weights(q) for q in z], tracked)
+    return out

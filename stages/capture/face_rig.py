@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import UserError
-from stages.mesh_geometry import split_seams
+from stages.mesh_geometry import geometric_vertices, split_seams
 
 # Controls of the procedural face rig; each is one expression target (a per-vertex displacement).
 CONTROLS = (
@@ -427,7 +427,7 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarr
     corner, as the rig came, and read_obj + split_seams give this numbering back."""
     faces = np.asarray(faces)
     v_faces = faces if weld is None else weld[faces]
-    kept = len(vertices) if weld is None else int((weld == np.arange(len(weld))).sum())  # the originals come first
+    kept = len(vertices) if weld is None else int(geometric_vertices(weld).sum())  # the originals come first
     lines = ["# facestudio rig mesh, metres"]
     lines += [f"v {a:.7f} {b:.7f} {c:.7f}" for a, b, c in vertices[:kept]]
     if uvs is not None:

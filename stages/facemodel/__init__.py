@@ -19,7 +19,7 @@ from pipeline.errors import UserError
 def run(ctx: StageContext) -> None:
     from stages.capture.face_rig import load_face_rig
     from stages.capture.session import Session
-    from stages.mesh_geometry import weld_of
+    from stages.mesh_geometry import geometric_vertices, weld_of
 
     from .model import FaceModel, atlas, decimate, default_roi, pca_basis, transfer
     from .params import FacemodelParams
@@ -38,8 +38,6 @@ def run(ctx: StageContext) -> None:
                  len(face_rig.targets))
     x0, faces, uvs, targets, landmarks = face_rig.vertices, face_rig.faces, face_rig.uvs, face_rig.targets, face_rig.landmarks
     weld = face_rig.weld if face_rig.weld is not None else np.arange(len(x0))
-    if face_rig.weld is not None:
-        ctx.log.info("UV seams: %d vertices split into %d", int((weld == np.arange(len(x0))).sum()), len(x0))
     if uvs is None:
         vmap, faces, uvs = atlas(x0, faces, folder / p.rig_neutral)
         weld = weld_of(vmap)
@@ -57,8 +55,10 @@ def run(ctx: StageContext) -> None:
     if (folder / "albedo.png").exists():
         shutil.copyfile(folder / "albedo.png", ctx.out_dir / "albedo.png")
     k = basis.shape[0]
-    ctx.metrics.update({"vertices": len(x0), "seam_copies": int((weld != np.arange(len(x0))).sum()),
-                        "faces": len(faces), "targets": len(targets), "components": k,
+    copies = int((~geometric_vertices(weld)).sum())
+    if copies:
+        ctx.log.info("UV seams: %d vertices split into %d", len(x0) - copies, len(x0))
+    ctx.metrics.update({"vertices": len(x0), "seam_copies": copies, "faces": len(faces), "targets": len(targets), "components": k,
                         "explained_variance": float(model.explained[k - 1])})
     if 0 < p.reduce_faces < len(faces):
         idx, verts_r, faces_r = decimate(x0, faces, p.reduce_faces)

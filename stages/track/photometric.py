@@ -18,7 +18,7 @@ import numpy as np
 
 from calibration.camera import Camera
 from stages.imaging import fit_gains, sample_bilinear
-from stages.mesh_geometry import vertex_normals
+from stages.mesh_geometry import geometric_vertices, vertex_normals
 from stages.visibility import camera_view
 
 
@@ -41,7 +41,7 @@ def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction:
     motion = np.sqrt(np.einsum("k,knj->n", spread**2, basis**2))
     keep = motion >= fraction * motion.max()
     if weld is not None:
-        keep &= weld == np.arange(len(weld))
+        keep &= geometric_vertices(weld)
     ids = np.flatnonzero(keep)
     if len(ids) > count:
         ids = ids[np.linspace(0, len(ids) - 1, count).round().astype(np.int64)]
