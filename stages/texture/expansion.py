@@ -20,7 +20,9 @@ submodular). Metrics (Potts included) always are; where a term is not, it is tru
 Rother et al. 2005 ("Digital tapestry"): A (the cost of the current labelling) is kept and B and C are raised by
 half the deficit each, so the truncated move energy is an upper bound of the true one that equals it at x = 0,
 and a move found on it can never raise the true energy. The solver counts those terms (ExpansionResult.truncated)
-and accepts a move only if the true energy, from the untruncated V, goes down.
+and accepts a move only if the true energy, from the untruncated V, goes down. A Potts term w [l_a != l_b] has a
+closed form with fewer t-links: where the two ends agree it is w [x_a != x_b], an arc of w each way and nothing on
+the nodes; where they differ, an arc a -> b of w and -w on b's switching.
 
 A graph is built only over the free nodes where alpha is feasible and that are not labelled alpha already; every
 other node is a constant, and an edge from a graph node to a constant becomes a unary term of the graph node.
@@ -193,6 +195,7 @@ class _State:
     incidence: tuple[np.ndarray, np.ndarray, np.ndarray]
     result: ExpansionResult
     potts_w: np.ndarray | None = None   # the weights when pairwise is potts() with w >= 0: its move terms in closed form
+    graph: maxflow.GraphFloat | None = None  # the moves' min-cut graph, made once and reset per move
 
     def expand(self, alpha: int) -> bool:
         """One expansion move on alpha; True if it was taken (it lowered the true energy)."""
@@ -209,39 +212,47 @@ class _State:
         e_a = np.flatnonzero(in_a > in_b)     # a in the graph, b a constant
         e_b = np.flatnonzero(in_a < in_b)
         a_both, b_both = a[e_both], b[e_both]
-        cap, to_a, to_b, c_a, b_b = self._terms(alpha, e_both, a_both, b_both, e_a, e_b)
         ga, gb = gid[a_both], gid[b_both]
+        cap, rcap, on, gain, c_a, b_b = self._terms(alpha, e_both, a_both, b_both, ga, gb, e_a, e_b)
         # delta_i = cost(x_i = 1) - cost(x_i = 0), gathered in one bincount over every term that lands on a node.
-        where = np.concatenate([gid[a[e_a]], gid[b[e_b]], ga, gb])
-        what = np.concatenate([c_a - cur_pair[e_a], b_b - cur_pair[e_b], to_a, to_b])
+        where = np.concatenate([gid[a[e_a]], gid[b[e_b]], on])
+        what = np.concatenate([c_a - cur_pair[e_a], b_b - cur_pair[e_b], gain])
         delta = self.unary[nodes, alpha] - self.cur_unary[nodes] + np.bincount(where, what, minlength=n)
 
-        g = maxflow.Graph[float](n, len(e_both))
+        if self.graph is None:
+            self.graph = maxflow.Graph[float]()
+        g = self.graph
+        g.reset()  # one graph for every move: its buffers stay allocated (a fresh one page-faults them in each time)
         ids = g.add_nodes(n)
         # Source side is x = 0 (keep), sink side x = 1 (switch): s->i is cut when i switches, i->t when it keeps. Only
         # the difference matters, so the smaller of the two is shifted to zero and every capacity is non-negative.
         g.add_grid_tedges(ids, np.maximum(delta, 0.0), np.maximum(-delta, 0.0))
-        keep = cap > 0                                   # the arc a -> b is cut when a keeps and b switches
+        keep = (cap > 0) | (rcap > 0)        # the arc a -> b is cut when a keeps and b switches, b -> a the other way
         if not keep.all():
-            ga, gb, cap = ga[keep], gb[keep], cap[keep]
+            ga, gb, cap, rcap = ga[keep], gb[keep], cap[keep], rcap[keep]
         if len(cap):
-            g.add_edges(ga, gb, cap, np.zeros(len(cap)))
+            g.add_edges(ga, gb, cap, rcap)
         g.maxflow()
         changed = nodes[g.get_grid_segments(ids)]
         if not len(changed):
             return False
         return self._apply(alpha, changed)
 
-    def _terms(self, alpha: int, e_both: np.ndarray, a_both: np.ndarray, b_both: np.ndarray, e_a: np.ndarray,
-               e_b: np.ndarray) -> tuple[np.ndarray, ...]:
-        """The move's pairwise terms: (arc capacity B + C - A - D and the x = 1 costs C - A on a and D - C on b, for
-        edges inside the graph; V(alpha, l_b) on e_a and V(l_a, alpha) on e_b, edges to a constant node)."""
+    def _terms(self, alpha: int, e_both: np.ndarray, a_both: np.ndarray, b_both: np.ndarray, ga: np.ndarray,
+               gb: np.ndarray, e_a: np.ndarray, e_b: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The move's pairwise terms. For edges inside the graph: the arcs' capacities a -> b and b -> a, and the x = 1
+        costs they leave on their nodes (graph ids `on`, costs `gain`); for edges to a constant node: V(alpha, l_b) on
+        e_a and V(l_a, alpha) on e_b."""
         lab, big_a = self.lab, self.cur_pair[e_both]            # A = V(l_a, l_b): the current cost
         if self.potts_w is not None:
-            # Potts with w >= 0, where both ends differ from alpha: B = C = w, D = 0, always submodular.
+            # Potts with w >= 0, both ends other than alpha: B = C = w, D = 0. Where the ends agree (A = 0) the term is
+            # w [x_a != x_b], an arc of w each way; where they differ (A = w) it costs w unless both switch, an arc
+            # a -> b of w and -w on b's switching. Only the differing edges, few in a smooth labelling, reach the nodes.
             w = self.potts_w
             wb = w[e_both]
-            return 2 * wb - big_a, wb - big_a, -wb, w[e_a] * (lab[self.b[e_a]] != alpha), w[e_b] * (lab[self.a[e_b]] != alpha)
+            split = np.flatnonzero(big_a)
+            return (wb, wb - big_a, gb[split], -big_a[split], w[e_a] * (lab[self.b[e_a]] != alpha),
+                    w[e_b] * (lab[self.a[e_b]] != alpha))
         al = np.full(len(e_both), alpha, np.intp)
         big_b = _costs(self.pairwise, e_both, lab[a_both], al)   # B = V(l_a, alpha)
         big_c = _costs(self.pairwise, e_both, al, lab[b_both])   # C = V(alpha, l_b)
@@ -259,7 +270,8 @@ class _State:
         # Edges to a constant node: x = 0 keeps V(l_a, l_b), x = 1 pays V(alpha, l_b) (or V(l_a, alpha) from the b side).
         c_a = _costs(self.pairwise, e_a, np.full(len(e_a), alpha, np.intp), lab[self.b[e_a]])
         b_b = _costs(self.pairwise, e_b, lab[self.a[e_b]], np.full(len(e_b), alpha, np.intp))
-        return cap, big_c - big_a, big_d - big_c, c_a, b_b
+        return (cap, np.zeros(len(cap)), np.concatenate([ga, gb]), np.concatenate([big_c - big_a, big_d - big_c]), c_a,
+                b_b)
 
     def _apply(self, alpha: int, changed: np.ndarray) -> bool:
         """Take the move `changed` -> alpha if the true (untruncated) energy goes down; only their terms are evaluated."""
