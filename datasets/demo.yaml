@@ -23,3 +23,5 @@ params:
       board_captures: 200  # narrow lenses: the principal point needs many tilted views (docs/stages/calibrate.md)
   calibrate:
     coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable
+  animation:
+    input_noise: 2.0  # measured on the demo over 5 splits (docs/decisions.md); the default 0.5 suits fewer sequences (tiny)
