@@ -21,6 +21,7 @@ from pipeline.checks import CheckSpec, evaluate
 from stages.animation.data import LatentNormalisation, Script, assemble, label_script, padded_segments, split_sequences, steps
 from stages.animation.decode import decode_labels, decode_script
 from stages.animation.model import AnimationConfig, AnimationTask
+from stages.animation.scores import latent_spectrum, noise_floor
 from stages.learning.trainer import CHECKPOINT, TrainConfig, train
 
 LATENT, LABELS, REST = 6, 5, 4
@@ -261,3 +262,21 @@ def test_split_means_are_those_of_runs_with_the_next_seeds(tiny_copy, tmp_path):
     assert second["splits"] == 1 and second["rmse_test_splits"] == second["rmse_test"]
     for name in ("rmse_test", "rmse_test_current_only", "mouth_err_mm_test", "mouth_err_mm_test_current_only"):
         assert first[f"{name}_splits"] == pytest.approx((first[name] + second[name]) / 2, rel=1e-9, abs=1e-12), name
+
+
+def test_noise_floor_and_spectrum_find_white_noise_beside_smooth_motion():
+    """Two sequences of latents: a slow sine in dimension 0 and white noise of std 0.3 in dimension 1. The floor is
+    the noise's std (the sine's curvature adds little), and the spectrum puts the sine first, autocorrelated, and the
+    noise second, not."""
+    rng = np.random.default_rng(4)
+    seqs = []
+    for length in (400, 300):
+        t = np.arange(length)
+        seqs.append(np.stack([2.0 * np.sin(2 * np.pi * t / 80), 0.3 * rng.standard_normal(length)], axis=1))
+    # per element: the noise dimension gives 0.3, the sine's second differences (amplitude 2 (2 pi / 80)^2) almost 0
+    assert noise_floor(seqs) == pytest.approx(0.3 / np.sqrt(2), rel=0.06)
+    share, lag1 = latent_spectrum(seqs)
+    assert share[0] == pytest.approx(2.0**2 / 2 / (2.0**2 / 2 + 0.09), rel=0.03)
+    assert lag1[0] == pytest.approx(np.cos(2 * np.pi / 80), abs=0.01)
+    assert abs(lag1[1]) < 0.1
+    assert np.isnan(noise_floor([np.zeros((2, 3))]))

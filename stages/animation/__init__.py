@@ -34,7 +34,7 @@ def run(ctx: StageContext) -> None:
     from .model import losses
     from .params import AnimationParams
     from .report import write_report
-    from .scores import mouth_error_mm, rmse, test_figures
+    from .scores import mouth_error_mm, noise_floor, rmse, test_figures
     from .training import train_split
 
     p = AnimationParams.model_validate(ctx.params)
@@ -100,6 +100,7 @@ def run(ctx: StageContext) -> None:
         "rmse_test_onestep": onestep_rmse(net, test_data),
         "mouth_err_mm_test_vae": mouth_error_mm(face.x0, face.basis, face.landmarks, [weights_of(z) for z in truth_test],
                                                 tracked),
+        "latent_noise_floor": noise_floor(zn),
         "epochs": len(results["next"].history), "best_epoch": results["next"].best_epoch,
         "train_seconds": seconds["next"],
     }

@@ -37,6 +37,35 @@ def _curves(ctx: StageContext, results: dict) -> None:
     plt.close(fig)
 
 
+def _spectrum(ctx: StageContext, zn: list[np.ndarray], shown: int = 24) -> None:
+    import matplotlib.pyplot as plt
+
+    from .scores import latent_spectrum
+
+    share, lag1 = latent_spectrum(zn)
+    k = min(shown, len(share))
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.bar(np.arange(k), share[:k], color=plt.cm.viridis(np.clip(lag1[:k], 0, 1)))
+    ax.set_xlabel("principal component of the normalised latents")
+    ax.set_ylabel("share of the variance")
+    twin = ax.twinx()
+    twin.plot(np.arange(k), lag1[:k], "k.-", lw=0.8)
+    twin.set_ylim(0, 1)
+    twin.set_ylabel("lag-1 autocorrelation (dots)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    large = np.flatnonzero(share >= 0.05)  # the components that matter to the RMSE
+    worst = int(large[np.argmin(lag1[large])]) if len(large) else 0
+    ctx.report.image("latent_spectrum.png", fig,
+                     "The latents' principal components over every sequence, coloured and dotted by their frame-to-frame "
+                     "autocorrelation (smooth motion near 1, white noise near 0). Of those holding 5 % or more of the "
+                     f"variance the least autocorrelated is number {worst} ({100 * share[worst]:.1f} %, "
+                     f"{lag1[worst]:.2f}): a component with variance but little autocorrelation is mostly noise that the "
+                     "labels cannot predict, often from upstream (a PCA weight the tracker moves though the recording does "
+                     f"not). The latents' white-noise floor (`latent_noise_floor`): {ctx.metrics['latent_noise_floor']:.3f}.")
+    plt.close(fig)
+
+
 def _shade_segments(ax, script, labels: list[str]) -> None:
     for k, (s, e, lab) in enumerate(script.segments()):
         a, b = s - script.frames[0], e - script.frames[0]
@@ -174,6 +203,7 @@ def write_report(ctx: StageContext, p, corpus, zn: list[np.ndarray], test: np.nd
         rows.append(row)
     ctx.report.table(rows, "Held-out sequences")
     _curves(ctx, results)
+    _spectrum(ctx, zn)
     _trajectories(ctx, p, corpus, zn, test, predicted, labels)
     _strip(ctx, corpus, zn, test, predicted, vae, norm)
     _styles(ctx, corpus, styles, style_of)

@@ -1,4 +1,5 @@
-"""The animation's figures: latent RMSE, and the mouth's 3-D error in millimetres (what a person would judge)."""
+"""The animation's figures: latent RMSE, the mouth's 3-D error in millimetres (what a person would judge), and how much
+of the latents is frame-to-frame noise that no predictor of the next frame can follow."""
 
 from __future__ import annotations
 
@@ -28,6 +29,27 @@ def mouth_error_mm(x0: np.ndarray, basis: np.ndarray, landmarks: np.ndarray, b: 
     pred = mouth_points(x0, basis, landmarks, np.concatenate([q[1:] for q in b]))
     true = mouth_points(x0, basis, landmarks, np.concatenate([q[1:] for q in b_true]))
     return float(1000 * np.linalg.norm(pred - true, axis=2).mean())
+
+
+def noise_floor(zn: list[np.ndarray]) -> float:
+    """The RMS per element of white noise that alone would give the normalised latents' second differences within
+    each sequence: sqrt(mean |z[t+1] - 2 z[t] + z[t-1]|^2 / 6). An upper bound of the noise (smooth motion adds its
+    curvature), and so roughly the error that even a perfect model of the face's motion would keep."""
+    d2 = [(q[2:] - 2 * q[1:-1] + q[:-2]).ravel() for q in zn if len(q) >= 3]
+    return float(np.sqrt(np.mean(np.concatenate(d2) ** 2) / 6)) if d2 else float("nan")
+
+
+def latent_spectrum(zn: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The principal components of the normalised latents of every sequence, by decreasing variance: each one's share
+    of the variance and its lag-1 autocorrelation within the sequences, (L,) each. A component that carries variance
+    but little autocorrelation is frame-to-frame noise."""
+    frames = np.concatenate(zn).astype(np.float64)
+    mean = frames.mean(axis=0)
+    _, singular, vt = np.linalg.svd(frames - mean, full_matrices=False)
+    pcs = [(q - mean) @ vt.T for q in zn if len(q) >= 2]
+    now, after = np.concatenate([q[:-1] for q in pcs]), np.concatenate([q[1:] for q in pcs])
+    lag1 = (now * after).sum(axis=0) / np.sqrt((now**2).sum(axis=0) * (after**2).sum(axis=0))
+    return singular**2 / (singular**2).sum(), lag1
 
 
 CONTEXT_SUFFIX = {"next": "", "current": "_current_only"}  # the network, the current-label-only ablation
