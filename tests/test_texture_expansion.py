@@ -276,3 +276,19 @@ def test_benchmark_runs_on_one_frame(monkeypatch):
     assert results["texture_expansion.peak_mb.frames1"]["value"] > 0
     if "texture_expansion.energy_ratio.frames1" in results:
         assert results["texture_expansion.energy_ratio.frames1"]["value"] <= 1.01
+
+
+def test_potts_closed_form_makes_the_same_moves_as_the_general_terms():
+    """potts() takes its closed form (arcs of w each way where the ends agree); the same energy given as a plain
+    function goes through the general B + C - A - D terms. Random weights leave no ties, so every move's cut, and
+    the labelling found, must be the same."""
+    rng = np.random.default_rng(7)
+    unary = _random_unary(rng, 900, 5, 0.4)
+    edges = _grid_edges(30, 30)
+    weights = rng.uniform(0.2, 3.0, len(edges))
+    closed = alpha_expansion(unary, edges, potts(weights))
+    general = alpha_expansion(unary, edges, _table(weights, 1 - np.eye(5)))
+    assert closed.moves == general.moves > 5
+    np.testing.assert_array_equal(closed.labels, general.labels)
+    assert closed.energy == pytest.approx(general.energy, rel=1e-12)
+    assert closed.history == pytest.approx(general.history, rel=1e-12)
