@@ -137,7 +137,7 @@ def alpha_expansion(unary: np.ndarray, edges: np.ndarray, pairwise: Pairwise, la
     if potts_w is not None and not (np.isfinite(potts_w).all() and (potts_w >= 0).all()):
         potts_w = None  # negative (repulsive) Potts weights are not submodular: the general path truncates them
     state = _State(unary, feasible, free, lab, a, b, pairwise, cur_unary, cur_pair, _incidence(a, b, n_nodes), result,
-                   potts_w)
+                   maxflow.Graph[float](), potts_w)
 
     rng = np.random.default_rng(seed)
     candidates = np.flatnonzero((feasible & free[:, None]).any(axis=0))  # labels some free node may take
@@ -194,8 +194,8 @@ class _State:
     cur_pair: np.ndarray
     incidence: tuple[np.ndarray, np.ndarray, np.ndarray]
     result: ExpansionResult
+    graph: maxflow.GraphFloat  # every move's min-cut graph, reset per move: its buffers stay allocated
     potts_w: np.ndarray | None = None   # the weights when pairwise is potts() with w >= 0: its move terms in closed form
-    graph: maxflow.GraphFloat | None = None  # the moves' min-cut graph, made once and reset per move
 
     def expand(self, alpha: int) -> bool:
         """One expansion move on alpha; True if it was taken (it lowered the true energy)."""
@@ -219,10 +219,8 @@ class _State:
         what = np.concatenate([c_a - cur_pair[e_a], b_b - cur_pair[e_b], gain])
         delta = self.unary[nodes, alpha] - self.cur_unary[nodes] + np.bincount(where, what, minlength=n)
 
-        if self.graph is None:
-            self.graph = maxflow.Graph[float]()
         g = self.graph
-        g.reset()  # one graph for every move: its buffers stay allocated (a fresh one page-faults them in each time)
+        g.reset()  # a fresh graph per move would page-fault its buffers in again each time
         ids = g.add_nodes(n)
         # Source side is x = 0 (keep), sink side x = 1 (switch): s->i is cut when i switches, i->t when it keeps. Only
         # the difference matters, so the smaller of the two is shifted to zero and every capacity is non-negative.
