@@ -46,7 +46,7 @@ def run(ctx: StageContext) -> None:
         x0 = x0[vmap]
         targets = {k: d[vmap] for k, d in targets.items()}
         ctx.log.info("xatlas: %d vertices after seams", len(x0))
-    basis, singular = pca_basis(targets, p.components)
+    basis, singular = pca_basis(targets, p.components, weld)
     roi = tuple(float(v) for v in p.roi) if p.roi else default_roi(uvs, landmarks)
     if len(roi) != 4 or not (0 <= roi[0] < roi[2] <= 1 and 0 <= roi[1] < roi[3] <= 1):
         raise UserError(f"facemodel param roi {list(roi)} must be [u0, v0, u1, v1] with 0 <= u0 < u1 <= 1, 0 <= v0 < v1 <= 1")

@@ -1,7 +1,8 @@
 """The actor's face model: neutral x0, PCA basis B of expression deformations, UVs, landmarks, ROI.
 
-x = x0 + sum_k b_k B_k, with B orthonormal over the stacked vertex coordinates (metres), computed by
-SVD of the face rig's expression targets (each target one sample, the neutral the reference).
+x = x0 + sum_k b_k B_k, with B orthonormal over the stacked coordinates of the geometric vertices (metres),
+computed by SVD of the face rig's expression targets (each target one sample, the neutral the reference); a copy
+split off at a UV seam carries its vertex's rows.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import UserError
+from stages.mesh_geometry import geometric_vertices
 
 # Landmarks that bound the default texture-space ROI: the lower jaw, the nose base and the mouth.
 ROI_LANDMARKS = list(range(2, 15)) + list(range(31, 36)) + list(range(48, 68))
@@ -20,7 +22,7 @@ ROI_LANDMARKS = list(range(2, 15)) + list(range(31, 36)) + list(range(48, 68))
 @dataclass
 class FaceModel:
     x0: np.ndarray  # (N, 3)
-    basis: np.ndarray  # (K, N, 3), orthonormal
+    basis: np.ndarray  # (K, N, 3), orthonormal over the geometric vertices
     singular_values: np.ndarray  # of all targets, descending
     faces: np.ndarray  # (F, 3)
     uvs: np.ndarray  # (N, 2)
@@ -45,6 +47,11 @@ class FaceModel:
         """Each component's standard deviation over the face rig's targets (K,): the scale of the tracker's prior."""
         return self.singular_values[:len(self.basis)] / np.sqrt(len(self.target_names))
 
+    def project(self, delta: np.ndarray) -> np.ndarray:
+        """(K,) the weights of the basis' orthogonal projection of a deformation delta (N, 3) from x0."""
+        kept = geometric_vertices(self.weld)
+        return self.basis[:, kept].reshape(len(self.basis), -1) @ delta[kept].ravel()
+
     def save(self, path: Path) -> None:
         np.savez(path, x0=self.x0, basis=self.basis, singular_values=self.singular_values, faces=self.faces,
                  uvs=self.uvs, landmarks=self.landmarks, roi=np.array(self.roi), target_names=np.array(self.target_names),
@@ -57,15 +64,20 @@ class FaceModel:
                        tuple(float(v) for v in d["roi"]), [str(n) for n in d["target_names"]], d["weld"])
 
 
-def pca_basis(targets: dict[str, np.ndarray], components: int) -> tuple[np.ndarray, np.ndarray]:
-    names = list(targets)
-    D = np.stack([targets[n].ravel() for n in names])  # (targets, 3N)
+def pca_basis(targets: dict[str, np.ndarray], components: int, weld: np.ndarray | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """(basis (k, N, 3), singular values) of the targets' deltas. With `weld` (a mesh split at UV seams) the PCA is
+    over the geometric vertices, each counted once, and a seam copy takes its vertex's rows: it moves with it exactly,
+    and the seams do not weigh twice in the components."""
+    n = len(next(iter(targets.values())))
+    kept = np.arange(n) if weld is None else np.flatnonzero(geometric_vertices(weld))
+    D = np.stack([targets[name][kept].ravel() for name in targets])  # (targets, 3 kept)
     _, s, vt = np.linalg.svd(D, full_matrices=False)
     k = min(components, len(s))
-    n = D.shape[1] // 3
     # A sign convention makes the basis reproducible: each component's largest entry is positive.
     signs = np.sign(vt[np.arange(k), np.abs(vt[:k]).argmax(1)])
-    return (vt[:k] * signs[:, None]).reshape(k, n, 3), s
+    basis = (vt[:k] * signs[:, None]).reshape(k, len(kept), 3)
+    return (basis if weld is None else basis[:, np.searchsorted(kept, weld)]), s
 
 
 def default_roi(uvs: np.ndarray, landmarks: np.ndarray, margin: float = 0.15) -> tuple[float, float, float, float]:

@@ -57,10 +57,9 @@ def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray
     controls = gt.labels(take)["controls"]
     if face_rig is not None and len(face_rig.vertices) == len(model.x0) and set(controls) <= set(face_rig.targets):
         skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
-        flat = model.basis.reshape(len(model.basis), -1)
         for i, f in enumerate(frames):
             local = face_rig.deformed(dict(zip(controls, truth["weights"][f])))
-            coefficients = flat @ (local - model.x0).ravel()  # B is orthonormal: the projection's weights
+            coefficients = model.project(local - model.x0)
             b_true[i] = coefficients
             best = deformed(model.x0, model.basis, coefficients)
             floor[i] = np.sqrt(((best - local)[skin] ** 2).sum(1).mean()) * 1000
