@@ -187,10 +187,14 @@ def tiny(tmp_path_factory, worker_id: str) -> TinyRun:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The test files that do without the tiny run first: under pytest-xdist one worker runs the tiny preset while
-    the other gets on with those."""
+    """The order in which make test's workers (pytest-xdist, a file at a time, `--no-loadscope-reorder`) take the
+    files: first one file that needs the tiny run and holds a slow test, so that one worker starts the tiny run at
+    once; then the files that do without it, while it runs; then the other files that need it. Within each group the
+    files with slow tests come first, so the longest work does not start last."""
     uses_tiny = {item.path for item in items if "tiny" in getattr(item, "fixturenames", ())}
-    items.sort(key=lambda item: item.path in uses_tiny)
+    slow = {item.path for item in items if item.get_closest_marker("slow")}
+    first = next((item.path for item in items if item.path in uses_tiny and item.path in slow), None)
+    items.sort(key=lambda item: (item.path != first, item.path in uses_tiny, item.path not in slow))  # stable: by file
 
 
 @pytest.fixture

@@ -309,19 +309,22 @@ def _status(spec: Path, store: Path) -> dict:
 
 
 def _lighten(spec: Path) -> None:
-    """Lighter trainers, landmarks-only tracking, a smaller texture and viewer: a test of what reruns, not of what the
-    stages reach (the first run takes half the time)."""
+    """Lighter trainers, no cross-checks, landmarks-only tracking, a smaller texture, one short preview clip: a test of
+    what reruns, not of what the stages reach (the first run takes a third of the time)."""
     doc = yaml.safe_load(spec.read_text())
     params = doc["params"]
+    params["calibrate"] |= {"compare_mrcal": False, "cross_validate": False}
     params["landmark_predictor"]["trainer"] = {"cascade_depth": 4, "num_trees_per_cascade_level": 40, "oversampling_amount": 5}
-    params["texture"] = {"size": 64, "eval_frames": 0, "sweeps": 1}
+    params["texture"] = {"size": 32, "eval_frames": 0, "sweeps": 1, "seam_levelling": False}
     params["vae"]["epochs"] = 3
     params["track"] = {"objective": "landmarks"}
-    params["animation"] = {"epochs": 20, "ablation": False}
-    params["preview"]["viewer_frames"] = 10
+    params["animation"] = {"epochs": 20, "ablation": False, "splits": 1}
+    params["preview"] = {"texts": [], "expression": ["<smile>"], "styles": [[0.0, 0.0]], "turntable_deg": 0,
+                         "viewer_frames": 10}
     spec.write_text(yaml.safe_dump(doc, sort_keys=False))
 
 
+@pytest.mark.slow
 def test_annotation_fix_reruns_only_what_depends_on_it(tiny, tmp_path):
     """An exported recording run once, every stage; an annotation fix reruns annotations, animation and preview
     (and nothing when the fix changes no label); a landmark fix reruns landmark_predictor, landmarks and track."""

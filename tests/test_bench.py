@@ -15,6 +15,7 @@ from collections import defaultdict
 from numbers import Real
 from pathlib import Path
 
+import pytest
 from conftest import REPO, TinyRun
 
 # The smallest sizes that still run every part of every bench: see each bench module's docstring.
@@ -70,6 +71,7 @@ def manifest(run: TinyRun, stage: str) -> dict:
     return json.loads((run.artifact(stage) / "manifest.json").read_text())
 
 
+@pytest.mark.slow
 def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     expected = registered_benchmarks()
     assert {"engine", "engine.scale", "capture", "capture.storage", "annotations", "calibrate", "landmarks", "track",

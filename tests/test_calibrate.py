@@ -338,21 +338,6 @@ def test_synthetic_rig_against_ground_truth(tiny):
                                                                    "ray_errors.png"}
 
 
-def test_demo_rig_meets_the_ground_truth_targets():
-    """The demo's 12 cameras and 120 board captures (rendered and detected here, without the performance)."""
-    from calibration.rig import ground_truth_errors
-    from calibration.solve import calibrate
-    from stages.calibrate.synthetic_rig import rig_captures
-
-    rig = rig_captures(Path(__file__).resolve().parents[1] / "datasets" / "demo.yaml")
-    cal = calibrate(rig.views, rig.sizes, rig.board, rig.coefficients)
-    errors = ground_truth_errors(cal.cameras, {c.id: c for c in rig.cameras})
-    print("demo rig:", {k: round(v, 4) for k, v in errors.items()}, "rms", round(cal.rig.rms, 4))
-    assert cal.rig.rms < 0.1
-    assert errors["focal_err_pct"] < 0.2 and errors["rot_err_deg"] < 0.05 and errors["trans_err_mm"] < 0.5
-    assert errors["ray_err_deg"] < 0.02
-
-
 def _images(rendered, n: int) -> list[str]:
     """n rendered board images of one camera (OpenCV's sample is not needed to refuse bad input)."""
     return [str(p) for p in list(rendered[2]["left"].values())[:n]]

@@ -44,11 +44,22 @@ def test_tiny_preset_size_and_metrics(tiny):
             assert len(_frames(art, take, cam)) == n
 
 
-def test_same_seed_same_digests(tiny, tmp_path):
-    again = json.loads(facestudio("run", "--dataset", "datasets/tiny.yaml", "--store", str(tmp_path / "s"),
-                                  "--until", "facemodel", "--json").stdout)
+def test_same_seed_same_digests(tmp_path):
+    """Two runs of one seed in two stores: the same files. The tiny preset cut to one word, no expression take and 4
+    board captures (determinism does not need all of its frames)."""
+    doc = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
+    doc["dag"] = str(REPO / "dag.yaml")
+    synthetic = doc["params"]["capture"]["synthetic"]
+    synthetic["script"] |= {"words_per_take": 1, "expression_takes": []}
+    synthetic["board_captures"] = 4
+    spec = tmp_path / "mini.yaml"
+    spec.write_text(yaml.safe_dump(doc, sort_keys=False))
+    runs = [json.loads(facestudio("run", "--dataset", str(spec), "--store", str(tmp_path / f"s{n}"), "--until", "facemodel",
+                                  "--json").stdout) for n in (1, 2)]
     for stage in ("capture", "facemodel"):
-        assert again["stages"][stage]["digest"] == tiny.summary["stages"][stage]["digest"], stage
+        assert runs[0]["stages"][stage]["digest"] == runs[1]["stages"][stage]["digest"], stage
+    frames = json.loads((tmp_path / "s1" / "capture" / runs[0]["stages"]["capture"]["key"] / "manifest.json").read_text())
+    assert frames["metrics"]["board_captures"] == 4 and frames["metrics"]["frames"] > 0
 
 
 def _sample(img: np.ndarray, p: np.ndarray) -> np.ndarray:

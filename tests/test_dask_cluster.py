@@ -58,6 +58,7 @@ def cluster(tmp_path: Path) -> Iterator[str]:
                 proc.kill()
 
 
+@pytest.mark.slow
 def test_a_dask_cluster_of_two_workers_makes_the_local_runs_artifacts(tiny_copy: TinyRun, cluster: str):
     from distributed import Client
 

@@ -98,6 +98,7 @@ def _frames_of(video: Path) -> np.ndarray:
         return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
 
 
+@pytest.mark.slow
 def test_animate_on_the_tiny_preset(tiny_copy, tmp_path):
     store = str(tiny_copy.store)
     clip, export = tmp_path / "mama.mp4", tmp_path / "export"
