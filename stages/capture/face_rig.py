@@ -428,14 +428,21 @@ def write_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, uvs: np.ndarr
     faces = np.asarray(faces)
     v_faces = faces if weld is None else weld[faces]
     kept = len(vertices) if weld is None else int(geometric_vertices(weld).sum())  # the originals come first
-    lines = ["# facestudio rig mesh, metres"]
-    lines += [f"v {a:.7f} {b:.7f} {c:.7f}" for a, b, c in vertices[:kept]]
+    text = "# facestudio rig mesh, metres\n" + _rows("v %.7f %.7f %.7f\n", vertices[:kept])
     if uvs is not None:
-        lines += [f"vt {a:.7f} {b:.7f}" for a, b in uvs]
-        lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(v_faces + 1, faces + 1)]
+        text += _rows("vt %.7f %.7f\n", uvs)
+        corners = np.stack([v_faces + 1, faces + 1], axis=2).reshape(len(faces), 6)  # v/vt of each corner
+        text += _rows("f %d/%d %d/%d %d/%d\n", corners)
     else:
-        lines += [f"f {a} {b} {c}" for a, b, c in v_faces + 1]
-    path.write_text("\n".join(lines) + "\n")
+        text += _rows("f %d %d %d\n", v_faces + 1)
+    path.write_text(text)
+
+
+def _rows(line: str, values: np.ndarray) -> str:
+    """Every row of values (n, k) through a printf-style line of k fields, in one formatting call (a Python loop
+    over the rows took 3 s of each synthetic capture's 17 rig files)."""
+    values = np.asarray(values)
+    return (line * len(values)) % tuple(values.ravel().tolist())
 
 
 def write_face_rig(rig: FaceRig, folder: Path) -> None:
