@@ -9,6 +9,7 @@ import shutil
 import sqlite3
 import subprocess
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -119,6 +120,16 @@ def toy(tmp_path: Path) -> ToyProject:
     project.write_dag(TOY_DAG)
     project.write_spec({"name": "toy", "dag": "dag.yaml", "sources": {"data": "data"}})
     return project
+
+
+def tiny_variant(path: Path, edit: Callable[[dict], None]) -> Path:
+    """The tiny preset's spec with `edit` applied to its document, written to path (its dag named by absolute path,
+    so that the spec runs from anywhere)."""
+    doc = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
+    doc["dag"] = str(REPO / "dag.yaml")
+    edit(doc)
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
 
 
 def facestudio(*args: str, cwd: Path = REPO, check: bool = True, timeout: float = 900) -> subprocess.CompletedProcess:

@@ -14,8 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-import yaml
-from conftest import REPO, facestudio
+from conftest import facestudio, tiny_variant
 
 from pipeline.checks import CheckSpec, evaluate
 from stages.animation.data import LatentNormalisation, Script, assemble, label_script, padded_segments, split_sequences, steps
@@ -249,11 +248,7 @@ def test_split_means_are_those_of_runs_with_the_next_seeds(tiny_copy, tmp_path):
     stage with seed 1 and one split (the same training, the same decoding, in another work folder)."""
     first = json.loads((tiny_copy.artifact("animation") / "manifest.json").read_text())["metrics"]
     assert first["splits"] == 2
-    spec = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
-    spec["dag"] = str(REPO / "dag.yaml")
-    spec["params"]["animation"] = {"seed": 1, "splits": 1}
-    path = tmp_path / "seed1.yaml"
-    path.write_text(yaml.safe_dump(spec))
+    path = tiny_variant(tmp_path / "seed1.yaml", lambda doc: doc["params"].update(animation={"seed": 1, "splits": 1}))
     summary = json.loads(facestudio("run", "--dataset", str(path), "--store", str(tiny_copy.store), "--until", "animation",
                                     "--json").stdout)
     assert summary["stages"]["vae"]["state"] == "cached" and summary["stages"]["animation"]["state"] == "ran"

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from conftest import REPO, facestudio, ict_landmarks, shared_dataset
+from conftest import facestudio, ict_landmarks, shared_dataset, tiny_variant
 from test_recording_format import truncate_keeping_index
 
 from stages.capture.session import Session
@@ -47,13 +47,12 @@ def test_tiny_preset_size_and_metrics(tiny):
 def test_same_seed_same_digests(tmp_path):
     """Two runs of one seed in two stores: the same files. The tiny preset cut to one word, no expression take and 4
     board captures (determinism does not need all of its frames)."""
-    doc = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
-    doc["dag"] = str(REPO / "dag.yaml")
-    synthetic = doc["params"]["capture"]["synthetic"]
-    synthetic["script"] |= {"words_per_take": 1, "expression_takes": []}
-    synthetic["board_captures"] = 4
-    spec = tmp_path / "mini.yaml"
-    spec.write_text(yaml.safe_dump(doc, sort_keys=False))
+    def cut(doc: dict) -> None:
+        synthetic = doc["params"]["capture"]["synthetic"]
+        synthetic["script"] |= {"words_per_take": 1, "expression_takes": []}
+        synthetic["board_captures"] = 4
+
+    spec = tiny_variant(tmp_path / "mini.yaml", cut)
     runs = [json.loads(facestudio("run", "--dataset", str(spec), "--store", str(tmp_path / f"s{n}"), "--until", "facemodel",
                                   "--json").stdout) for n in (1, 2)]
     for stage in ("capture", "facemodel"):
@@ -256,18 +255,17 @@ def test_dlib_sees_a_face(tiny):
 def test_synthetic_studio_renders_a_supplied_face_rig(tmp_path):
     """The same generator plays the performance on ICT-FaceKit (ARKit-style targets)."""
     ict = shared_dataset("ict-facekit") / "FaceXModel"
-    spec = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
-    spec["dag"] = str(REPO / "dag.yaml")
-    spec["sources"] = {"actor_rig": str(ict), "rig": str(ict)}
-    synthetic = spec["params"]["capture"]["synthetic"]
-    synthetic["studio"]["rings"] = [{"elevation_deg": 0, "azimuths_deg": [0]}]
-    synthetic["script"].update(words_per_take=1, expression_takes=[["openmouth"]])
-    synthetic["board_captures"] = 2
-    synthetic["face_rig"] = {"neutral": "generic_neutral_mesh.obj", "targets": "*.obj", "scale": 0.01,
-                        "landmarks": ict_landmarks(ict.parent),
-                        "offset": [0.0, 0.015, -0.02]}
-    path = tmp_path / "ict.yaml"
-    path.write_text(yaml.safe_dump(spec))
+
+    def on_ict(doc: dict) -> None:
+        doc["sources"] = {"actor_rig": str(ict), "rig": str(ict)}
+        synthetic = doc["params"]["capture"]["synthetic"]
+        synthetic["studio"]["rings"] = [{"elevation_deg": 0, "azimuths_deg": [0]}]
+        synthetic["script"].update(words_per_take=1, expression_takes=[["openmouth"]])
+        synthetic["board_captures"] = 2
+        synthetic["face_rig"] = {"neutral": "generic_neutral_mesh.obj", "targets": "*.obj", "scale": 0.01,
+                                 "landmarks": ict_landmarks(ict.parent), "offset": [0.0, 0.015, -0.02]}
+
+    path = tiny_variant(tmp_path / "ict.yaml", on_ict)
     summary = json.loads(facestudio("run", "--dataset", str(path), "--store", str(tmp_path / "s"), "--until", "capture",
                                     "--json").stdout)
     art = tmp_path / "s" / "capture" / summary["stages"]["capture"]["key"]

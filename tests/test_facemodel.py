@@ -7,18 +7,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
-from conftest import REPO, facestudio, ict_landmarks, shared_dataset
+from conftest import facestudio, ict_landmarks, shared_dataset, tiny_variant
 
 
 def _tiny_spec_with(tmp_path: Path, sources: dict, facemodel: dict) -> Path:
-    spec = yaml.safe_load((REPO / "datasets" / "tiny.yaml").read_text())
-    spec["dag"] = str(REPO / "dag.yaml")
-    spec["sources"] = sources
-    spec["params"]["facemodel"] = facemodel
-    path = tmp_path / "spec.yaml"
-    path.write_text(yaml.safe_dump(spec))
-    return path
+    def edit(doc: dict) -> None:
+        doc["sources"] = sources
+        doc["params"]["facemodel"] = facemodel
+
+    return tiny_variant(tmp_path / "spec.yaml", edit)
 
 
 def test_procedural_rig_model(tiny):
