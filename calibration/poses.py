@@ -12,17 +12,20 @@ Every function accepts one vector / matrix or a stack of them (leading dimension
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 
 def R_from_axis_angle(r: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of axis-angle vectors (..., 3): axis times angle in radians."""
+    from scipy.spatial.transform import Rotation  # here, not at load: scipy.spatial is half a second of every CLI call
+
     r = np.asarray(r, dtype=np.float64)
     return Rotation.from_rotvec(r.reshape(-1, 3)).as_matrix().reshape(*r.shape[:-1], 3, 3)
 
 
 def axis_angle_from_R(R: np.ndarray) -> np.ndarray:
     """Axis-angle vectors (..., 3), angle in [0, pi], of rotation matrices (..., 3, 3)."""
+    from scipy.spatial.transform import Rotation
+
     R = np.asarray(R, dtype=np.float64)
     return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
 

@@ -320,8 +320,12 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = build_parser()
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    for module in _extension_modules():
-        COMMANDS.update(importlib.import_module(module).add_commands(sub))
+    words = sys.argv[1:] if argv is None else argv
+    if not (words and words[0] in sub.choices):
+        # a domain command, --help or a typo: the parser needs the domain's commands too. The engine's own
+        # commands do without them (half a second of imports on every `status`).
+        for module in _extension_modules():
+            COMMANDS.update(importlib.import_module(module).add_commands(sub))
     args = parser.parse_args(argv)
     signal.signal(signal.SIGTERM, _terminated)  # a kill ends a run as Ctrl-C does: lock released, run recorded
     try:

@@ -52,6 +52,10 @@ def find_module(name: str, roots: Sequence[Path]) -> ModuleSource | None:
 ImportStatement = tuple[int, str, tuple[str, ...], bool]  # level, module, names, runs when the module loads
 
 
+# An import is a statement, so only nodes that hold statements are walked, not expressions (a tenth of the nodes)
+BODIES = (ast.stmt, ast.excepthandler, ast.match_case)
+
+
 @lru_cache(maxsize=4096)
 def _parsed_imports(path: Path, mtime_ns: int, size: int) -> tuple[ImportStatement, ...]:
     """Every import statement of a file; cached per file version."""
@@ -64,8 +68,9 @@ def _parsed_imports(path: Path, mtime_ns: int, size: int) -> tuple[ImportStateme
                 out.extend((0, alias.name, (), at_load) for alias in child.names)
             elif isinstance(child, ast.ImportFrom):
                 out.append((child.level, child.module or "", tuple(a.name for a in child.names if a.name != "*"), at_load))
-            # a function's body runs when it is called, not when its module is imported
-            visit(child, at_load and not isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
+            elif isinstance(child, BODIES):
+                # a function's body runs when it is called, not when its module is imported
+                visit(child, at_load and not isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)))
 
     visit(tree, True)
     return tuple(out)
