@@ -23,6 +23,8 @@ params:
     coefficients: 4  # the synthetic lenses are k1 k2 p1 p2; narrow lenses leave k3 unobservable
   landmark_predictor:
     min_faces: 12  # 3 annotated frames x 6 cameras (4 % of the tiny takes); the demo has some 20 frames x 12 cameras
+    trainer:  # a third of the default trees for 12 training faces: 5 s of training, not 44 (and nme_io 0.020, not 0.031)
+      num_trees_per_cascade_level: 100
   roi:
     size: 32
   vae:  # a small network for a short run: the test checks the plumbing, the demo the quality

@@ -16,7 +16,7 @@ from stages.mesh_geometry import face_normals, vertex_normals
 from stages.visibility import camera_view
 
 from .params import TextureParams
-from .selection import FrameTerms, TakeSelection, Weights, adjacency, frame_terms, label_change_frac, solve_take
+from .selection import FrameTerms, TakeSelection, VertexViews, Weights, adjacency, frame_terms, label_change_frac, solve_take
 from .synthesis import TexelMap, seam_error, seam_levelling, synthesize, vertex_colours
 
 Images = list[np.ndarray | None]  # per camera (H, W, 3) float32 RGB in [0, 1]
@@ -101,14 +101,15 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
     gains = camera_gains(vertex_colours(world0, cameras, first, visible_vertices(cameras, world0, faces, first, p.min_cos)))
     evaluated = min(p.eval_frames, len(frames)) if heldout is not None else 0
     kept: dict[int, FrameTerms] = {}
-    window_images: dict[int, tuple[np.ndarray, Images]] = {}  # a window's posed meshes and frames, until textured
+    # a window's posed meshes, frames and vertex views, until textured
+    window_images: dict[int, tuple[np.ndarray, Images, VertexViews]] = {}
 
     def terms_at(k: int) -> FrameTerms:
         t0 = time.perf_counter()
         t = frames[k]
         world, images = posed_mesh(x0, basis, pose[t], b[t]), images_at(t)
-        window_images[k] = (world, images)
         out = frame_terms(cameras, images, gains, world, faces, edge_vertices, p.data_term, p.min_cos)
+        window_images[k] = (world, images, out.vertices)
         if k < evaluated:
             kept[k] = out
         seconds["terms"] += time.perf_counter() - t0
@@ -121,11 +122,12 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
     def texture_window(first: int, labels: np.ndarray) -> None:
         t0 = time.perf_counter()
         for k in range(first, first + len(labels)):
-            world, images = window_images.pop(k)
+            world, images, views = window_images.pop(k)
             t = frames[k]
             frame_labels = labels[k - first].astype(np.int64)
             texture, filled, missing, (seam_before, seam_after) = texture_frame(
-                cameras, world, faces, texmap, region, frame_labels, images, gains, p, seam_errors=True)
+                cameras, world, faces, texmap, region, frame_labels, images, gains, p,
+                level_colours(cameras, world, images, views, gains), seam_errors=True)
             before.append(seam_before)
             after.append(seam_after)
             unfilled.append(missing)
@@ -156,15 +158,20 @@ def extract_take(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, faces
                         float(np.mean(unfilled)), seconds, evaluation, eyes, heldout_views, len(faces))
 
 
+def level_colours(cameras: list[Camera], world: np.ndarray, images: Images, views: VertexViews,
+                  gains: np.ndarray) -> np.ndarray:
+    """The vertex colours (C, N, 3) that seam levelling and the seam error compare: sampled where the frame's terms
+    found each vertex visible, divided by the gains (NaN: unseen)."""
+    return vertex_colours(world, cameras, images, views.visible, views.px) / gains[:, None, :]
+
+
 def texture_frame(cameras: list[Camera], world: np.ndarray, faces: np.ndarray, texmap: TexelMap, region: np.ndarray,
-                  labels: np.ndarray, images: Images, gains: np.ndarray, p: TextureParams, seam_errors: bool = False):
-    """One frame's texture from its labels: seam levelling (when the params ask for it), synthesis, holes in
-    `region` filled. Returns the texture, its filled mask, the fraction of the region filled from neighbours,
-    and with seam_errors the seam error before and after levelling (else None)."""
-    colours = corrections = errors = None
-    if p.seam_levelling or seam_errors:
-        visible = visible_vertices(cameras, world, faces, images, p.min_cos)
-        colours = vertex_colours(world, cameras, images, visible) / gains[:, None, :]
+                  labels: np.ndarray, images: Images, gains: np.ndarray, p: TextureParams, colours: np.ndarray | None,
+                  seam_errors: bool = False):
+    """One frame's texture from its labels: seam levelling of `colours` (level_colours; when the params ask for
+    it), synthesis, holes in `region` filled. Returns the texture, its filled mask, the fraction of the region
+    filled from neighbours, and with seam_errors the seam error before and after levelling (else None)."""
+    corrections = errors = None
     if p.seam_levelling:
         corrections = seam_levelling(faces, labels, colours, p.seam_smoothness)
     if seam_errors:
@@ -189,27 +196,31 @@ def _heldout(cameras, x0, basis, faces, texmap, region, pose, b, frames, terms, 
     for ft in terms:
         cost = ft.cost.copy()
         cost[:, heldout] = np.inf
-        masked.append(FrameTerms(cost, ft.edge_colour, ft.area_px))
+        masked.append(FrameTerms(cost, ft.edge_colour, ft.area_px, ft.vertices.without(heldout)))
     methods = {"expansion": ("expansion", True), "argmin": ("argmin", True), "no_temporal": ("expansion", False)}
-    out, views = {}, {}
-    for name, (method, temporal) in methods.items():
-        selection = solve_take(lambda k: masked[k], len(frames), pair_faces, weights, p.window, method, temporal, p.sweeps)
-        scores = []
-        for k, t in enumerate(frames):
-            world = posed_mesh(x0, basis, pose[t], b[t])
-            images = images_at(t)
+    selections = {name: solve_take(lambda k: masked[k], len(frames), pair_faces, weights, p.window, method, temporal,
+                                   p.sweeps) for name, (method, temporal) in methods.items()}
+    scores: dict[str, list[float]] = {name: [] for name in methods}
+    views = {}
+    for k, t in enumerate(frames):  # each frame read and its vertices sampled once for the three labellings
+        world = posed_mesh(x0, basis, pose[t], b[t])
+        images = images_at(t)
+        sources = list(images)
+        sources[heldout] = None  # the held-out camera textures nothing
+        colours = level_colours(cameras, world, sources, masked[k].vertices, gains) if p.seam_levelling else None
+        for name, selection in selections.items():
             labels = selection.labels[k].astype(np.int64)
-            sources = list(images)
-            sources[heldout] = None  # the held-out camera textures nothing
-            texture, filled, _, _ = texture_frame(cameras, world, faces, texmap, region, labels, sources, gains, p)
+            texture, filled, _, _ = texture_frame(cameras, world, faces, texmap, region, labels, sources, gains, p, colours)
             rendered, mask = render(cameras[heldout], t, texture, filled)
             rendered = np.clip(rendered * gains[heldout], 0, 1)
-            scores.append(psnr_db(rendered, images[heldout], mask))
+            scores[name].append(psnr_db(rendered, images[heldout], mask))
             if k == 0:
                 views[name] = (rendered, images[heldout], mask)
-        out[name] = float(np.mean(scores))
+    out = {}
+    for name, s in scores.items():  # the order of summary.json's keys as it was
+        out[name] = float(np.mean(s))
         if name == "expansion":
-            out["label_change_frac"] = label_change_frac(selection.labels)
+            out["label_change_frac"] = label_change_frac(selections["expansion"].labels)
     return out, views
 
 

@@ -25,7 +25,7 @@ import numpy as np
 
 from calibration.camera import Camera
 from stages.imaging import sample_bilinear
-from stages.mesh_geometry import face_normals
+from stages.mesh_geometry import face_normals, vertex_normals
 from stages.visibility import camera_view
 
 from .expansion import alpha_expansion
@@ -44,50 +44,73 @@ def adjacency(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass
+class VertexViews:
+    """Which camera sees which vertex of a posed mesh, (C, N) bool (facing, not grazing, not occluded; a camera without
+    an image sees none), and where, (C, N, 2) pixels: found with the data term's depth test, so that the frame's seam
+    levelling needs no second one."""
+
+    visible: np.ndarray
+    px: np.ndarray
+
+    def without(self, camera: int) -> VertexViews:
+        """The same views with one camera seeing nothing (held out)."""
+        visible = self.visible.copy()
+        visible[camera] = False
+        return VertexViews(visible, self.px)
+
+
+@dataclass
 class FrameTerms:
     """One frame's terms: the data cost (F, C) (inf: infeasible) and edge colours (E, C, 3) (gain-corrected)."""
 
     cost: np.ndarray
     edge_colour: np.ndarray
     area_px: np.ndarray  # (F, C) projected area where feasible, else 0
+    vertices: VertexViews | None = None
 
 
 def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: np.ndarray, world: np.ndarray,
                 faces: np.ndarray, edge_vertices: np.ndarray, data_term: Literal["area", "gmi"], min_cos: float) -> FrameTerms:
     """The terms of one frame: world (N, 3) the posed mesh, images (H, W, 3) float32 per camera (None: missing),
     gains (C, 3)."""
-    C, F = len(cameras), len(faces)
+    C, F, N = len(cameras), len(faces), len(world)
     normals = face_normals(world, faces)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
     centroids = (world[faces[:, 0]] + world[faces[:, 1]] + world[faces[:, 2]]) / 3
+    # the triangles' centroids and the vertices tested against one depth buffer per camera: the vertices' views
+    # are the seam levelling's (VertexViews)
+    points, point_normals = np.concatenate([centroids, world]), np.concatenate([normals, vertex_normals(world, faces)])
     quality = np.zeros((F, C))
     area = np.zeros((F, C))
     colour = np.zeros((len(edge_vertices), C, 3), np.float32)
+    seen = np.zeros((C, N), bool)
+    vertex_px = np.full((C, N, 2), np.nan)
     for c, cam in enumerate(cameras):
         if images[c] is None:
             continue
-        px = cam.project(world)
+        px = vertex_px[c] = cam.project(world)
         p0, p1, p2 = px[faces[:, 0]], px[faces[:, 1]], px[faces[:, 2]]
         # a centroid's or an edge midpoint's image is that of its corners' mean to well under a pixel on a
         # mesh whose triangles span a few pixels: one projection per vertex serves all three
-        view = camera_view(cam, world, faces, centroids, normals, min_cos=min_cos, vertex_px=px,
-                           points_px=(p0 + p1 + p2) / 3)
+        view = camera_view(cam, world, faces, points, point_normals, min_cos=min_cos, vertex_px=px,
+                           points_px=np.concatenate([(p0 + p1 + p2) / 3, px]))
+        seen[c] = view.visible[F:]
         u, v = p1 - p0, p2 - p0
         a = 0.5 * np.abs(u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0])
         in_image = (px[:, 0] >= 0) & (px[:, 0] <= cam.width - 1) & (px[:, 1] >= 0) & (px[:, 1] <= cam.height - 1)
         inside = in_image[faces[:, 0]] & in_image[faces[:, 1]] & in_image[faces[:, 2]]
-        ok = view.visible & inside & (a > 0)
+        ok = view.visible[:F] & inside & (a > 0)
         area[ok, c] = a[ok]
         quality[ok, c] = a[ok]
         if data_term == "gmi":
             grey = images[c].mean(axis=2)
             gy, gx = np.gradient(grey)
             magnitude = np.sqrt(gx**2 + gy**2)[..., None].repeat(3, axis=2)
-            quality[ok, c] *= sample_bilinear(magnitude, view.px[ok])[:, 0] + 1e-3
+            quality[ok, c] *= sample_bilinear(magnitude, view.px[:F][ok])[:, 0] + 1e-3
         colour[:, c] = sample_bilinear(images[c], 0.5 * (px[edge_vertices[:, 0]] + px[edge_vertices[:, 1]])) / gains[c]
     best = quality.max(axis=1, keepdims=True)
     cost = np.where(quality > 0, 1.0 - quality / np.maximum(best, 1e-20), np.inf)
-    return FrameTerms(cost, colour, area)
+    return FrameTerms(cost, colour, area, VertexViews(seen, vertex_px))
 
 
 @dataclass

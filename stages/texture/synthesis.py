@@ -144,16 +144,16 @@ def texel_map(uvs: np.ndarray, faces: np.ndarray, size: int, *, dilation: float 
 
 
 def vertex_colours(vertices: np.ndarray, cameras: list[Camera], images: list[np.ndarray | None],
-                   visible: np.ndarray) -> np.ndarray:
-    """Each vertex's colour in each camera (C, N, 3) float64, raw (not divided by gains): bilinear at its projection;
-    NaN where visible[c, v] is False or images[c] is None."""
+                   visible: np.ndarray, px: np.ndarray | None = None) -> np.ndarray:
+    """Each vertex's colour in each camera (C, N, 3) float64, raw (not divided by gains): bilinear at its projection
+    (px (C, N, 2), where the caller has it); NaN where visible[c, v] is False or images[c] is None."""
     vertices = np.asarray(vertices, dtype=np.float64)
     out = np.full((len(cameras), len(vertices), 3), np.nan)
     for c, (camera, image) in enumerate(zip(cameras, images)):
         seen = np.flatnonzero(visible[c])
         if image is None or not len(seen):
             continue
-        out[c, seen] = sample_bilinear(image, camera.project(vertices[seen]))
+        out[c, seen] = sample_bilinear(image, camera.project(vertices[seen]) if px is None else px[c, seen])
     return out
 
 
