@@ -204,9 +204,12 @@ class DaskExecutor:
             self.cluster = None
             self.client = Client(scheduler)
         else:
+            from .dask_quiet import QuietShutdown
+
             self.cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                         dashboard_address=None)
             self.client = Client(self.cluster)
+            self.client.register_plugin(QuietShutdown())
 
     def run(self, tasks: list[ChunkTask], on_done: Done) -> None:
         from distributed import as_completed

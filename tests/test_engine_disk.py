@@ -202,3 +202,31 @@ echo $? > "$OUT/verify.rc"
     freed = json.loads((out / "freed.json").read_text())
     assert freed["ok"] and freed["stages"]["ingest"]["state"] == "ran", freed
     assert int((out / "verify.rc").read_text()) == 0, (out / "verify.out").read_text()
+
+
+def test_a_heartbeat_cut_off_by_the_workers_own_shutdown_is_not_logged():
+    """The race behind a stack trace after a failed Dask run: a heartbeat in flight while the worker closes."""
+    pytest.importorskip("distributed")
+    import logging
+    from types import SimpleNamespace
+
+    from distributed.core import Status
+
+    from pipeline.dask_quiet import QuietShutdown
+
+    worker = SimpleNamespace(status=Status.running)
+    plugin = QuietShutdown()
+    plugin.setup(worker)
+    logger = logging.getLogger("distributed.worker")
+    try:
+        def record(message: str) -> logging.LogRecord:
+            return logger.makeRecord(logger.name, logging.ERROR, __file__, 1, message, (), None)
+
+        heartbeat = record("Failed to communicate with scheduler during heartbeat.")
+        assert plugin.keep(heartbeat)  # a running worker that lost its scheduler: logged
+        for status in (Status.closing, Status.closing_gracefully, Status.closed):
+            worker.status = status
+            assert not plugin.keep(heartbeat), status
+            assert plugin.keep(record("Unexpected exception during heartbeat. Closing worker."))  # anything else is
+    finally:
+        logger.removeFilter(plugin.keep)
