@@ -223,7 +223,25 @@ class DaskExecutor:
                 on_done(meta)
         except BaseException:
             self.client.cancel(futures)
+            self._wait_stopped({f.key for f in futures})
             raise
+
+    def _wait_stopped(self, keys: set[str], timeout_s: float = 120.0) -> None:
+        """Until none of `keys` occupies a worker's thread, or timeout_s. A cancelled task that had started runs to its
+        end (Dask cannot stop a thread), and what it writes under the store's tmp/ must be over before the runner
+        removes that folder and records the failure: on a full disk, a chunk still writing made the catalog's write
+        fail in place of the one message naming the chunk's file."""
+        def running(dask_worker, keys: frozenset = frozenset(keys)) -> int:
+            return sum(ts.key in keys for ts in dask_worker.state.all_running_tasks)
+
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                if not sum(self.client.run(running).values()):
+                    return
+            except Exception:  # noqa: BLE001  a worker or the scheduler gone: nothing of this run is left to wait for
+                return
+            time.sleep(0.2)
 
     def close(self) -> None:
         self.client.close()
