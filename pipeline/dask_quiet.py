@@ -2,8 +2,8 @@
 
 When such a worker closes, a heartbeat still in flight fails as its connections shut, and distributed
 logs that failure with a traceback ("Failed to communicate with scheduler during heartbeat"): after
-a run that stopped on an error, a stack trace on the technician's screen beside the one message that
-says what went wrong, about nothing. The plugin drops that record while the worker is closing, and
+a run that stopped on an error, the technician saw a stack trace that means nothing beside the one
+message that says what went wrong. The plugin drops that record while the worker is closing, and
 only then: a heartbeat that fails on a running worker (its scheduler gone) is still logged.
 """
 

@@ -221,9 +221,10 @@ class DaskExecutor:
                 if DISK_FULL_RESULT in meta:
                     raise OSError(*meta[DISK_FULL_RESULT])
                 on_done(meta)
-        except BaseException:
+        except BaseException as exc:
             self.client.cancel(futures)
-            self._wait_stopped({f.key for f in futures})
+            if not isinstance(exc, KeyboardInterrupt):  # Ctrl-C or a kill stops the run now
+                self._wait_stopped({f.key for f in futures})
             raise
 
     def _wait_stopped(self, keys: set[str], timeout_s: float = 120.0) -> None:
