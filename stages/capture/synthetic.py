@@ -10,7 +10,10 @@ Poses follow docs/conventions.md: a frame's head pose is a pose6 of the face fra
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -166,7 +169,7 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
 
     With `rig_folder` (the face rig of the dataset's `actor_rig` source, and spec.face_rig) the actor is
     that face rig; it is not copied into the recording, since the dataset already holds it."""
-    from .recording import PNG_PARAMS, write_video
+    from .recording import PNG_PARAMS
 
     rng = np.random.default_rng(seed)
     if spec.face_rig is not None:
@@ -191,38 +194,34 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
     total = sum(t.frames for t in takes) * len(cameras) + spec.board_captures * len(cameras)
     done = 0
 
-    def tick(what: str) -> None:
+    def tick(what: str, n: int = 1) -> None:
         nonlocal done
-        done += 1
+        done += n
         if progress:
             progress(what, done, total)
 
-    for take in takes:
-        frames: dict[str, list[np.ndarray]] = {c.id: [] for c in cameras}
-        lm3d = np.zeros((take.frames, 68, 3))
-        for f in range(take.frames):
-            world = head_world(face_rig, take.weights[f], take.pose[f])
-            lm3d[f] = world[face_rig.landmarks]
-            head.update(world)
-            if face_rig.eyes is not None:
-                face_rig.eyes.paint(albedo, take.eyes[f, 0], tuple(take.eyes[f, 1:]))
-                head.set_texture(albedo)
-            for ci, cam in enumerate(cameras):
-                ideal = renderer.render(cam, [head], BACKGROUND)
-                noise_rng = np.random.default_rng([seed, ci, f, len(take.name)])
-                frames[cam.id].append(sensor(ideal, cam, noise_rng, spec.noise_sigma, spec.blur_sigma))
-                tick("render")
-        for cam in cameras:
-            write_video(out / "takes" / take.name / f"{cam.id}.mp4", frames[cam.id], spec.script.fps)
-        lm2d = np.stack([cam.project(lm3d.reshape(-1, 3)).reshape(take.frames, 68, 2) for cam in cameras], axis=1)
-        labels, sequences = frame_labels(take, table)
-        np.savez(gt / f"{take.name}.npz", weights=take.weights, pose=take.pose, landmarks3d=lm3d,
-                 landmarks2d=lm2d, labels=labels, eyes=take.eyes)
-        (gt / f"{take.name}.labels.json").write_text(json.dumps({
-            "controls": list(CONTROLS), "cameras": [c.id for c in cameras], "labels": table.labels,
-            "frame_labels": labels.tolist(), "frame_sequences": sequences, "sequences": take.sequences,
-            "segments": [s.__dict__ for s in take.segments]}, indent=1))
-        _write_annotations(out / "annotations", take, spec.script.fps)
+    # the cameras' videos in one process per core, each with its own GL context (the renders of one process are
+    # the renders of many: a frame's image depends on its mesh, its eyes and the camera only)
+    workers = max(1, min(len(os.sched_getaffinity(0)), len(cameras)))
+    shares = [list(range(k, len(cameras), workers)) for k in range(workers)]
+    pool = None
+    if workers > 1:
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_renderer,
+                                   initargs=(face_rig, spec.supersample))
+    try:
+        for take in takes:
+            jobs = [(take, cameras, share, seed, spec, out) for share in shares]
+            if pool is None:
+                tick("render", _render_videos((face_rig, renderer, head, albedo), *jobs[0]))
+            else:
+                for job in as_completed([pool.submit(_render_videos, None, *job) for job in jobs]):
+                    tick("render", job.result())
+            lm3d = np.stack([head_world(face_rig, take.weights[f], take.pose[f])[face_rig.landmarks]
+                             for f in range(take.frames)])
+            _write_take_truth(gt, out, take, cameras, lm3d, table, spec.script.fps)
+    finally:
+        if pool is not None:
+            pool.shutdown()
 
     T_world_board = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
     for n, cam, img in board_captures(spec, cameras, renderer, T_world_board, seed):
@@ -237,6 +236,53 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
     (out / "session.yaml").write_text(yaml.safe_dump(session, sort_keys=False))
     return {"cameras": len(cameras), "takes": len(takes), "frames": sum(t.frames for t in takes),
             "camera_frames": sum(t.frames for t in takes) * len(cameras), "board_captures": len(T_world_board)}
+
+
+_RENDER_STATE: tuple | None = None  # a render process's (face rig, renderer, head mesh, albedo)
+
+
+def _start_renderer(face_rig: FaceRig, supersample: int) -> None:
+    global _RENDER_STATE
+    renderer = Renderer(supersample=supersample)
+    head = renderer.mesh(face_rig.faces, face_rig.uvs, face_rig.albedo, Material(), len(face_rig.vertices),
+                         weld=face_rig.weld)
+    _RENDER_STATE = (face_rig, renderer, head, face_rig.albedo.copy())
+
+
+def _render_videos(state: tuple | None, take: Take, cameras: list[Camera], share: list[int], seed: int,
+                   spec: SyntheticSpec, out: Path) -> int:
+    """The videos of cameras `share` (indices into cameras) for one take; returns the camera-frames rendered.
+    state: (face rig, renderer, head mesh, albedo), or None for this render process's own."""
+    from .recording import write_video
+
+    face_rig, renderer, head, albedo = state or _RENDER_STATE
+    frames: dict[int, list[np.ndarray]] = {ci: [] for ci in share}
+    for f in range(take.frames):
+        head.update(head_world(face_rig, take.weights[f], take.pose[f]))
+        if face_rig.eyes is not None:
+            face_rig.eyes.paint(albedo, take.eyes[f, 0], tuple(take.eyes[f, 1:]))  # the whole eye region, anew
+            head.set_texture(albedo)
+        for ci in share:
+            ideal = renderer.render(cameras[ci], [head], BACKGROUND)
+            noise_rng = np.random.default_rng([seed, ci, f, len(take.name)])
+            frames[ci].append(sensor(ideal, cameras[ci], noise_rng, spec.noise_sigma, spec.blur_sigma))
+    for ci in share:
+        write_video(out / "takes" / take.name / f"{cameras[ci].id}.mp4", frames[ci], spec.script.fps)
+    return take.frames * len(share)
+
+
+def _write_take_truth(gt: Path, out: Path, take: Take, cameras: list[Camera], lm3d: np.ndarray, table: LabelTable,
+                      fps: float) -> None:
+    """A take's ground truth (weights, pose, landmarks, labels, eyes) and its annotation files."""
+    lm2d = np.stack([cam.project(lm3d.reshape(-1, 3)).reshape(take.frames, 68, 2) for cam in cameras], axis=1)
+    labels, sequences = frame_labels(take, table)
+    np.savez(gt / f"{take.name}.npz", weights=take.weights, pose=take.pose, landmarks3d=lm3d,
+             landmarks2d=lm2d, labels=labels, eyes=take.eyes)
+    (gt / f"{take.name}.labels.json").write_text(json.dumps({
+        "controls": list(CONTROLS), "cameras": [c.id for c in cameras], "labels": table.labels,
+        "frame_labels": labels.tolist(), "frame_sequences": sequences, "sequences": take.sequences,
+        "segments": [s.__dict__ for s in take.segments]}, indent=1))
+    _write_annotations(out / "annotations", take, fps)
 
 
 def _write_annotations(folder: Path, take: Take, fps: float) -> None:
