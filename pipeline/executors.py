@@ -240,7 +240,7 @@ class DaskExecutor:
             try:
                 if not sum(self.client.run(running).values()):
                     return
-            except Exception:  # noqa: BLE001  a worker or the scheduler gone: nothing of this run is left to wait for
+            except Exception:  # a worker or the scheduler gone: nothing of this run is left to wait for
                 return
             time.sleep(0.2)
 

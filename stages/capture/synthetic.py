@@ -211,14 +211,15 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
     try:
         for take in takes:
             jobs = [(take, cameras, share, seed, spec, out) for share in shares]
-            if pool is None:
-                tick("render", _render_videos((face_rig, renderer, head, albedo), *jobs[0]))
-            else:
-                for job in as_completed([pool.submit(_render_videos, None, *job) for job in jobs]):
-                    tick("render", job.result())
+            rendering = [pool.submit(_render_videos, None, *job) for job in jobs] if pool is not None else []
+            # the take's truth while its videos render (7 ms a frame to pose the head for its landmarks)
             lm3d = np.stack([head_world(face_rig, take.weights[f], take.pose[f])[face_rig.landmarks]
                              for f in range(take.frames)])
             _write_take_truth(gt, out, take, cameras, lm3d, table, spec.script.fps)
+            if pool is None:
+                tick("render", _render_videos((face_rig, renderer, head, albedo), *jobs[0]))
+            for job in as_completed(rendering):
+                tick("render", job.result())
     finally:
         if pool is not None:
             pool.shutdown()
