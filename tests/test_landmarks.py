@@ -49,14 +49,16 @@ def test_tiny_preset_landmarks_end_to_end(tiny):
     predictor = json.loads((tiny.artifact("landmark_predictor") / "manifest.json").read_text())["metrics"]
     print("tiny landmark_predictor:", predictor)
     assert predictor["actor_predictor"] == 1 and predictor["annotated_faces"] == 18  # 3 frames x 6 cameras
-    assert predictor["train_nme_io"] < 0.02 and predictor["heldout_nme_io"] < 0.08
+    # measured 0.0013 / 0.018 with the faces upscaled 4 times (0.0051 / 0.046 on whole pixels)
+    assert predictor["train_nme_io"] < 0.005 and predictor["heldout_nme_io"] < 0.03
     m = json.loads((tiny.artifact("landmarks") / "manifest.json").read_text())["metrics"]
     print("tiny landmarks:", m)
     assert m["detect_rate"] == 1.0 and m["triangulated_frac"] == 1.0
     assert m["reprojection_px"] < 2.0
     # trained on 12 faces of 3 frames, the actor predictor already beats the generic model on this actor
-    assert m["nme_io"] < 0.045 and m["nme_io"] < 0.6 * m["nme_io_pretrained"]
-    assert m["nme_io_triangulated"] < 0.04
+    # (measured: 0.016 against 0.079; 0.031 on whole pixels)
+    assert m["nme_io"] < 0.025 and m["nme_io"] < 0.4 * m["nme_io_pretrained"]
+    assert m["nme_io_triangulated"] < 0.02
     assert m["scored_camera_frames"] == m["camera_frames"] - 18  # the annotated faces are not scored
     art = LandmarksArtifact.load(tiny.artifact("landmarks"))
     session = json.loads((tiny.artifact("capture") / "session.json").read_text())
@@ -166,3 +168,80 @@ def test_too_few_annotations_fall_back_or_fail_by_the_params(tmp_path):
     (capture / "landmarks" / "take" / "cam" / "000001.png").write_bytes(b"broken")
     with pytest.raises(UserError, match="000001.png: cannot decode the image that 000001.pts annotates"):
         run(_predictor_ctx(capture, tmp_path / "broken", {"predictor": "actor", "min_faces": 2}))
+
+
+def test_an_upscaled_crop_samples_the_image_where_its_coordinates_say():
+    """A linear ramp is reproduced exactly by bilinear resizing: the crop's value at to_crop(p) is the image's at p,
+    so a prediction in the crop maps back to the right sub-pixel position (a slip of a tenth of a pixel fails here).
+    A float grey image keeps the check exact; a uint8 colour one comes out grey, within the rounding."""
+    from stages.landmark_predictor.ert import from_crop, to_crop, upscaled_crop
+
+    y, x = np.mgrid[0:120, 0:160].astype(float)
+    ramp = (40 + 0.9 * x + 0.6 * y).astype(np.float32)
+    box = np.array([52.3, 31.8, 50.0, 50.0])
+    colour, _ = upscaled_crop(np.repeat(np.rint(ramp)[..., None], 3, axis=2).astype(np.uint8), box, 4)
+    assert colour.ndim == 2 and colour.dtype == np.uint8
+    for upscale in (2, 4):
+        crop, origin = upscaled_crop(ramp, box, upscale)
+        assert crop.shape[0] == upscale * (int(np.ceil(31.8 + 50 + 7.5)) + 1 - int(np.floor(31.8 - 7.5)))
+        u, v = np.meshgrid(np.arange(4, crop.shape[1] - 4, 7), np.arange(4, crop.shape[0] - 4, 5))
+        xy = from_crop(np.stack([u, v], axis=-1).astype(float), origin, upscale)
+        np.testing.assert_allclose(to_crop(xy, origin, upscale), np.stack([u, v], axis=-1))
+        np.testing.assert_allclose(crop[v, u], 40 + 0.9 * xy[..., 0] + 0.6 * xy[..., 1], atol=1e-3)
+        if upscale == 4:
+            np.testing.assert_allclose(colour, crop, atol=1.5)  # two roundings and cv2's fixed-point weights
+
+
+def test_the_actor_predictor_trained_on_upscaled_faces_places_points_between_pixels(tiny, tmp_path):
+    """dlib holds points as whole pixels: trained and run at upscale 1 the points are integers, at 4 they fall on
+    quarter pixels, and the held-out annotated faces of the tiny recording come out closer to their clicks."""
+    import cv2
+
+    from stages.landmark_files import read_annotation_folder
+    from stages.landmark_predictor.ert import BoxConvention, train_actor_predictor
+    from stages.landmark_predictor.model import heldout_split
+    from stages.landmark_predictor.params import PredictorParams
+
+    folder = tiny.artifact("capture") / "landmarks"
+    annotations = read_annotation_folder(folder)
+    images = [np.ascontiguousarray(cv2.imread(str(a.image))[:, :, ::-1]) for a in annotations]
+    points = np.stack([a.points for a in annotations])
+    heldout = heldout_split([f"{a.image.parent.parent.name}/{a.image.parent.name}/{int(a.image.stem)}"
+                             for a in annotations], 0.34, 0)
+    options = PredictorParams().trainer.model_dump() | {"num_trees_per_cascade_level": 100}
+    result = {up: train_actor_predictor(images, points, heldout, options, BoxConvention(), 0, 2, up, (1.0,))
+              for up in (1, 4)}
+    print({up: (r.train_nme, r.heldout_nme) for up, r in result.items()})
+    convention = BoxConvention()
+    from stages.landmark_predictor.ert import predict_points
+
+    face = np.flatnonzero(heldout)[0]
+    whole = predict_points(result[1].model, images[face], convention.box(points[face]), 1)
+    quarter = predict_points(result[4].model, images[face], convention.box(points[face]), 4)
+    assert np.array_equal(whole, np.rint(whole))
+    # a crop's whole pixel u is (u + 0.5) / 4 - 0.5 in the image: four phases a pixel, an eighth off the integers
+    assert set(np.round(quarter % 1, 9).ravel()) == {0.125, 0.375, 0.625, 0.875}
+    assert result[4].heldout_nme < 0.75 * result[1].heldout_nme
+    assert result[4].train_nme < 0.5 * result[1].train_nme
+
+    # landmarks-images with the stage's actor.dat runs it at the scale that predictor.json beside it records
+    from stages.landmark_predictor.ert import FaceDetector, Predictor
+    from stages.landmark_predictor.model import TrainedPredictor
+    from stages.landmarks.multiview import faces_in_image
+
+    trained_dir = tiny.artifact("landmark_predictor")
+    actor = TrainedPredictor.load(trained_dir).predictor(trained_dir)
+    assert actor.upscale == 4
+    frame = [a for a in annotations if a.image.stem == annotations[0].image.stem and
+             a.image.parent.parent == annotations[0].image.parent.parent]
+    out = tmp_path / "faces.json"
+    facestudio("landmarks-images", "--out", str(out), "--predictor", str(trained_dir / "actor.dat"),
+               *[str(a.image) for a in frame])
+    found = json.loads(out.read_text())["images"]
+    assert len(found) == len(frame)
+    for entry, a in zip(found, frame):
+        image = np.ascontiguousarray(cv2.imread(str(a.image))[:, :, ::-1])
+        expected = faces_in_image(image, FaceDetector(1, one_face=False), actor, Predictor.pretrained())
+        assert len(entry["faces"]) == len(expected)
+        for face, (_, _, points) in zip(entry["faces"], expected):
+            np.testing.assert_allclose(face["points"], points, atol=0.006)  # the file's two decimals

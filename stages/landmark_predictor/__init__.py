@@ -59,11 +59,12 @@ def run(ctx: StageContext) -> None:
     heldout = heldout_split(ids, p.heldout_fraction, p.seed)
     convention = BoxConvention()
     ctx.progress.start(1, "train")
-    result = train_actor_predictor(images, points, heldout, p.trainer.model_dump(), convention, p.seed, p.threads)
+    result = train_actor_predictor(images, points, heldout, p.trainer.model_dump(), convention, p.seed, p.threads,
+                                   p.upscale)
     result.model.save(str(ctx.out_dir / ACTOR_FILE))
     trained = TrainedPredictor("actor", "trained on this actor's annotated frames", convention,
                                [i for i in ids if i], [i for i, h in zip(ids, heldout) if i and h], result.curve,
-                               p.trainer.model_dump(), result.train_nme, result.heldout_nme, len(annotations))
+                               p.trainer.model_dump(), result.train_nme, result.heldout_nme, len(annotations), p.upscale)
     trained.save(ctx.out_dir)
     ctx.metrics.update({"actor_predictor": 1, "train_nme_io": result.train_nme, "train_seconds": result.seconds,
                         "heldout_faces": int(heldout.sum())})

@@ -8,6 +8,12 @@ use: a studio shipping facestudio commercially trains its own (the actor predict
 A predictor was trained on boxes of one convention and must be given boxes of the same: the pretrained
 model on dlib's HOG boxes, the actor predictor on boxes made from its annotated points. `BoxConvention`
 makes either kind of box from a set of 68 points, so a box can follow the face from frame to frame.
+dlib's predictors and its trainer hold points as whole pixels: a prediction comes back rounded, and an annotation
+goes in rounded (0.41 px RMS each on the demo's 100-px faces, and the same rounding every frame while a point stands
+still). The actor predictor is therefore trained and run on the box's neighbourhood `upscale` times finer
+(`upscaled_crop`, bilinear), where a whole pixel is 1/upscale of the image's. The pretrained model runs on the
+image as it is: it was trained there, and on 40-px faces a finer crop moves its points by a pixel or more.
+
 Pure functions on arrays (RGB uint8 images, points as (68, 2) float 0-based pixel coordinates).
 """
 
@@ -23,6 +29,8 @@ import numpy as np
 N_POINTS = 68
 # the outer eye corners: the inter-ocular normaliser of nme_io (300-W's convention)
 EYE_OUTER = (36, 45)
+UPSCALE = 4  # the actor predictor's crops are this many times finer than the image: points to 1/4 px
+CROP_MARGIN = 0.15  # a crop reaches this fraction of the box's side beyond it (the trees sample a little outside)
 GROUPS = {"jaw": range(0, 17), "brows": range(17, 27), "nose": range(27, 36), "eyes": range(36, 48),
           "mouth": range(48, 68)}
 
@@ -79,6 +87,47 @@ def _points(shape) -> np.ndarray:
     return np.array([(p.x, p.y) for p in shape.parts()], dtype=np.float64)
 
 
+def upscaled_crop(image: np.ndarray, box: np.ndarray, upscale: int) -> tuple[np.ndarray, np.ndarray]:
+    """The box's neighbourhood of the image (CROP_MARGIN of its side around it, inside the image) in grey (the trees
+    read intensities; a third of the pixels to resize), resized `upscale` times (bilinear), and its origin: a pixel
+    position u of the crop is (u + 0.5) / upscale - 0.5 + origin in the image (cv2.resize's pixel-centre
+    convention, exact for an integer factor). upscale 1: the image itself."""
+    import cv2
+
+    if upscale == 1:
+        return image, np.zeros(2)
+    height, width = image.shape[:2]
+    left, top, w, h = (float(v) for v in box)
+    pad = CROP_MARGIN * max(w, h)
+    x0, y0 = max(0, int(np.floor(left - pad))), max(0, int(np.floor(top - pad)))
+    x1, y1 = min(width, int(np.ceil(left + w + pad)) + 1), min(height, int(np.ceil(top + h + pad)) + 1)
+    crop = image[y0:max(y1, y0 + 1), x0:max(x1, x0 + 1)]
+    if crop.ndim == 3:
+        crop = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(crop, None, fx=upscale, fy=upscale, interpolation=cv2.INTER_LINEAR), np.array([x0, y0], dtype=np.float64)
+
+
+def to_crop(xy: np.ndarray, origin: np.ndarray, upscale: int) -> np.ndarray:
+    """Image pixel positions (..., 2) -> positions in an `upscaled_crop` with that origin."""
+    return (xy - origin + 0.5) * upscale - 0.5
+
+
+def from_crop(uv: np.ndarray, origin: np.ndarray, upscale: int) -> np.ndarray:
+    """Positions in an `upscaled_crop` (..., 2) -> image pixel positions."""
+    return (uv + 0.5) / upscale - 0.5 + origin
+
+
+def _crop_box(box: np.ndarray, origin: np.ndarray, upscale: int) -> np.ndarray:
+    return np.concatenate([to_crop(np.asarray(box[:2], dtype=np.float64), origin, upscale),
+                           np.asarray(box[2:], dtype=np.float64) * upscale])
+
+
+def predict_points(model, image: np.ndarray, box: np.ndarray, upscale: int) -> np.ndarray:
+    """(68, 2) points of a dlib shape predictor in the box (left, top, width, height), to 1/upscale px."""
+    crop, origin = upscaled_crop(image, box, upscale)
+    return from_crop(_points(model(crop, _rectangle(_crop_box(box, origin, upscale)))), origin, upscale)
+
+
 @lru_cache(maxsize=1)
 def _hog_detector():
     import dlib
@@ -125,25 +174,26 @@ class Predictor:
     model: object
     convention: BoxConvention
     name: str
+    upscale: int = 1  # the scale the model was trained at, which it must run at
     calls: int = field(default=0)
     seconds: float = field(default=0.0)
 
     @classmethod
-    def load(cls, path: Path, convention: BoxConvention, name: str) -> Predictor:
+    def load(cls, path: Path, convention: BoxConvention, name: str, upscale: int = 1) -> Predictor:
         st = Path(path).stat()
-        return cls(_shape_predictor(str(path), st.st_size, st.st_mtime_ns), convention, name)
+        return cls(_shape_predictor(str(path), st.st_size, st.st_mtime_ns), convention, name, upscale)
 
     @classmethod
     def pretrained(cls) -> Predictor:
         return cls.load(pretrained_path(), HOG_CONVENTION, "pretrained")
 
     def predict(self, image: np.ndarray, box: np.ndarray) -> np.ndarray:
-        """(68, 2) points in the box (left, top, width, height)."""
+        """(68, 2) points in the box (left, top, width, height), to 1/upscale px."""
         started = time.perf_counter()
-        shape = self.model(image, _rectangle(box))
+        points = predict_points(self.model, image, box, self.upscale)
         self.seconds += time.perf_counter() - started
         self.calls += 1
-        return _points(shape)
+        return points
 
 
 def nme_io(points: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -173,21 +223,28 @@ def _training_options(options: dict, seed: int, threads: int):
     return opts
 
 
-def _train(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, options: dict, seed: int, threads: int):
+def _train(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, options: dict, seed: int, threads: int,
+           upscale: int):
+    """dlib's trainer on each face's upscaled crop, its points there (dlib rounds them to the crop's whole pixels)."""
     import dlib
 
-    objects = [[dlib.full_object_detection(_rectangle(b), [dlib.point(int(round(x)), int(round(y))) for x, y in p])]
-               for b, p in zip(boxes, points)]
-    return dlib.train_shape_predictor(images, objects, _training_options(options, seed, threads))
+    crops, objects = [], []
+    for image, box, pts in zip(images, boxes, points):
+        crop, origin = upscaled_crop(image, box, upscale)
+        parts = np.rint(to_crop(pts, origin, upscale)).astype(int)
+        crops.append(crop)
+        objects.append([dlib.full_object_detection(_rectangle(_crop_box(box, origin, upscale)),
+                                                   [dlib.point(int(x), int(y)) for x, y in parts])])
+    return dlib.train_shape_predictor(crops, objects, _training_options(options, seed, threads))
 
 
-def _mean_nme(model, images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray) -> float:
-    predicted = np.stack([_points(model(img, _rectangle(b))) for img, b in zip(images, boxes)])
+def _mean_nme(model, images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, upscale: int) -> float:
+    predicted = np.stack([predict_points(model, img, b, upscale) for img, b in zip(images, boxes)])
     return float(nme_io(predicted, points).mean())
 
 
 def train_actor_predictor(images: list[np.ndarray], points: np.ndarray, heldout: np.ndarray, options: dict,
-                          convention: BoxConvention, seed: int = 0, threads: int = 2,
+                          convention: BoxConvention, seed: int = 0, threads: int = 2, upscale: int = UPSCALE,
                           curve_fractions: tuple[float, ...] = (0.25, 0.5, 1.0)) -> TrainingResult:
     """Train on the annotated faces not held out; measure on both; retrain the final model on all.
 
@@ -205,11 +262,11 @@ def train_actor_predictor(images: list[np.ndarray], points: np.ndarray, heldout:
     for fraction in curve_fractions:
         subset = np.sort(order[:max(2, int(round(fraction * len(order))))])
         chosen = [images[i] for i in subset]
-        model = _train(chosen, boxes[subset], points[subset], options, seed, threads)
-        row = {"faces": int(len(subset)), "train_nme": _mean_nme(model, chosen, boxes[subset], points[subset])}
+        model = _train(chosen, boxes[subset], points[subset], options, seed, threads, upscale)
+        row = {"faces": int(len(subset)), "train_nme": _mean_nme(model, chosen, boxes[subset], points[subset], upscale)}
         if len(test):
-            row["heldout_nme"] = _mean_nme(model, [images[i] for i in test], boxes[test], points[test])
+            row["heldout_nme"] = _mean_nme(model, [images[i] for i in test], boxes[test], points[test], upscale)
         curve.append(row)
         train_nme, heldout_nme = row["train_nme"], row.get("heldout_nme")
-    final = _train(images, boxes, points, options, seed, threads) if len(test) else model
+    final = _train(images, boxes, points, options, seed, threads, upscale) if len(test) else model
     return TrainingResult(final, train_nme, heldout_nme, curve, time.perf_counter() - started)

@@ -50,6 +50,7 @@ class TrainedPredictor:
     train_nme: float | None = None
     heldout_nme: float | None = None
     faces: int = 0
+    upscale: int = 1  # the scale the actor model was trained at (an artifact from before the field: whole pixels)
 
     @classmethod
     def pretrained(cls, reason: str) -> TrainedPredictor:
@@ -70,4 +71,4 @@ class TrainedPredictor:
         """The dlib model this artifact names (folder: the artifact's)."""
         if self.kind == "pretrained":
             return Predictor.pretrained()
-        return Predictor.load(folder / ACTOR_FILE, self.convention, "actor")
+        return Predictor.load(folder / ACTOR_FILE, self.convention, "actor", self.upscale)

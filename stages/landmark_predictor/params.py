@@ -6,6 +6,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .ert import UPSCALE
+
 
 class TrainerOptions(BaseModel):
     """dlib's shape_predictor_training_options (Kazemi & Sullivan's ERT), the ones worth setting."""
@@ -29,4 +31,7 @@ class PredictorParams(BaseModel):
     heldout_fraction: float = Field(0.2, ge=0.0, lt=0.9, description="annotated frames kept out of training for its figures")
     seed: int = Field(0, description="the trainer's random seed and the held-out split")
     threads: int = Field(2, ge=1, description="trainer threads")
+    upscale: int = Field(UPSCALE, ge=1, le=8, description=(
+        "the trainer and the trained model see each face this many times finer than the image: dlib holds points as "
+        "whole pixels, so the points come to 1/upscale px"))
     trainer: TrainerOptions = Field(default_factory=TrainerOptions)

@@ -18,6 +18,7 @@ def landmarks_images(args: argparse.Namespace) -> int:
     import cv2
 
     from stages.landmark_predictor.ert import BoxConvention, FaceDetector, Predictor
+    from stages.landmark_predictor.model import INDEX, TrainedPredictor
 
     from .multiview import faces_in_image
 
@@ -27,8 +28,11 @@ def landmarks_images(args: argparse.Namespace) -> int:
         path = Path(args.predictor)
         if not path.is_file():
             raise UserError(f"{path}: no such predictor file")
+        # an artifact's actor.dat runs with the box convention and the scale it was trained at (predictor.json beside it)
+        trained = TrainedPredictor.load(path.parent) if (path.parent / INDEX).is_file() else None
         try:
-            predictor = Predictor.load(path, BoxConvention(), path.stem)
+            predictor = Predictor.load(path, trained.convention if trained else BoxConvention(), path.stem,
+                                       trained.upscale if trained else args.upscale)
         except RuntimeError as exc:
             raise UserError(f"{path}: not a dlib shape predictor ({exc})") from None
     detector = FaceDetector(args.upsample, one_face=False)
@@ -92,6 +96,8 @@ def add_commands(sub: argparse._SubParsersAction) -> dict[str, Callable[[argpars
     p = sub.add_parser("landmarks-images", help="68 landmarks on ordinary photos (HOG detector + ERT predictor)")
     p.add_argument("--out", required=True, help="JSON file: per image, each face's box, score and 68 points")
     p.add_argument("--predictor", help="a dlib .dat (e.g. a landmark_predictor artifact's actor.dat); default: pretrained")
+    p.add_argument("--upscale", type=int, default=1,
+                   help="the scale a --predictor without predictor.json beside it was trained at (default 1: whole pixels)")
     p.add_argument("--upsample", type=int, default=1,
                    help="times the detector upsamples each image (faces under 80 px need 1, under 40 px 2)")
     p.add_argument("images", nargs="+", metavar="IMAGE")

@@ -51,7 +51,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
         gray = [[_grey_frame(capture.path, take, cam, f) for cam in session.cameras] for f in frames]
         samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld)
         image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
-                          tuple(p.image_blur_px), p.image_rounds, p.image_tolerance)
+                          tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
     started = time.perf_counter()
     track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames], lm.confidence[frames],
                          lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap,

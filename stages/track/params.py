@@ -26,4 +26,7 @@ class TrackParams(BaseModel):
     image_blur_px: list[float] = Field([1.5], min_length=1, description="E_img: blur of the images per level, coarse to fine")
     image_rounds: int = Field(1, ge=1, description="E_img: alternations of references and solve per blur level")
     image_tolerance: float = Field(1e-3, gt=0, description="E_img: relative decrease of the cost that ends a solve")
+    landmark_noise_px: float = Field(0.25, gt=0, description=(
+        "E_img: the least noise assumed of the landmarks when their term becomes a chi-square (the landmark fit's "
+        "residual, at least this); 0.25: docs/stages/track.md"))
     overlays: int = Field(3, ge=0, description="sample frames with the projected mesh in the report")
