@@ -128,6 +128,9 @@ def place_board(mesh, outline: np.ndarray, T_world_board: np.ndarray) -> None:
     mesh.vbo.write(np.hstack([transform_points(T_world_board, outline), np.tile(normal, (4, 1))]).astype("f4").tobytes())
 
 
+BOARD_RUN = 25  # board captures a render job takes (each job builds the board's mesh once)
+
+
 def board_captures(spec: SyntheticSpec, cameras: list[Camera], renderer: Renderer, T_world_board: list[np.ndarray],
                    seed: int, captures: Sequence[int] | None = None) -> Iterator[tuple[int, Camera, np.ndarray]]:
     """(capture index, camera, RGB image) of the board at each pose, seen by every camera through its sensor;
@@ -169,8 +172,6 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
 
     With `rig_folder` (the face rig of the dataset's `actor_rig` source, and spec.face_rig) the actor is
     that face rig; it is not copied into the recording, since the dataset already holds it."""
-    from .recording import PNG_PARAMS
-
     rng = np.random.default_rng(seed)
     if spec.face_rig is not None:
         if rig_folder is None:
@@ -220,16 +221,19 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
                 tick("render", _render_videos((face_rig, renderer, head, albedo), *jobs[0]))
             for job in as_completed(rendering):
                 tick("render", job.result())
+        T_world_board = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
+        # the board captures too, in runs of consecutive captures (an image depends on its pose and camera only)
+        runs = [list(range(n, min(n + BOARD_RUN, len(T_world_board)))) for n in range(0, len(T_world_board), BOARD_RUN)]
+        if pool is None:
+            for run in runs:
+                tick("board", _render_boards(renderer, spec, cameras, T_world_board, seed, run, out))
+        else:
+            jobs = [pool.submit(_render_boards, None, spec, cameras, T_world_board, seed, run, out) for run in runs]
+            for job in as_completed(jobs):
+                tick("board", job.result())
     finally:
         if pool is not None:
             pool.shutdown()
-
-    T_world_board = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
-    for n, cam, img in board_captures(spec, cameras, renderer, T_world_board, seed):
-        target = out / "calib" / cam.id / f"{n:03d}.png"
-        target.parent.mkdir(parents=True, exist_ok=True)
-        write_image(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), PNG_PARAMS)
-        tick("board")
     (gt / "board_poses.json").write_text(json.dumps({"board": board.text, "poses": [T.tolist() for T in T_world_board]}))
     session = {"actor": spec.actor, "fps": spec.script.fps, "units": "m", "cameras": [c.id for c in cameras],
                "resolution": [spec.studio.width, spec.studio.height], "board": board.text,
@@ -270,6 +274,19 @@ def _render_videos(state: tuple | None, take: Take, cameras: list[Camera], share
     for ci in share:
         write_video(out / "takes" / take.name / f"{cameras[ci].id}.mp4", frames[ci], spec.script.fps)
     return take.frames * len(share)
+
+
+def _render_boards(renderer: Renderer | None, spec: SyntheticSpec, cameras: list[Camera], T_world_board: list[np.ndarray],
+                   seed: int, captures: list[int], out: Path) -> int:
+    """calib/<camera>/<n>.png of the board captures n in `captures`, in every camera; returns the images written.
+    renderer: None for this render process's own."""
+    from .recording import PNG_PARAMS
+
+    for n, cam, img in board_captures(spec, cameras, renderer or _RENDER_STATE[1], T_world_board, seed, captures):
+        target = out / "calib" / cam.id / f"{n:03d}.png"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write_image(str(target), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), PNG_PARAMS)
+    return len(captures) * len(cameras)
 
 
 def _write_take_truth(gt: Path, out: Path, take: Take, cameras: list[Camera], lm3d: np.ndarray, table: LabelTable,

@@ -72,7 +72,8 @@ def landmarks_benchmarks() -> list[Result]:
                  "details": {"faces": len(images), "predictor": trained.kind}},
                 {"name": f"landmarks.predictor_ms_per_face.{preset}", "value": ours_ms, "unit": "ms",
                  "target": f"<= {1.5 * bare_ms:.3g} (1.5 x dlib's bare call)",
-                 "details": {"note": "Predictor.predict: the box conversion and the points to numpy"}},
+                 "details": {"upscale": predictor.upscale,
+                             "note": "Predictor.predict: the upscaled grey crop, the box conversion, the points to numpy"}},
             ]
             for workers in workers_list:
                 t0 = time.perf_counter()
