@@ -17,10 +17,21 @@ import torch
 from conftest import facestudio, tiny_variant
 
 from pipeline.checks import CheckSpec, evaluate
-from stages.animation.data import LatentNormalisation, Script, assemble, label_script, padded_segments, split_sequences, steps
+from stages.animation.data import (
+    Corpus,
+    LatentNormalisation,
+    Script,
+    assemble,
+    label_script,
+    padded_segments,
+    split_sequences,
+    steps,
+)
 from stages.animation.decode import decode_labels, decode_script
-from stages.animation.model import AnimationConfig, AnimationTask
+from stages.animation.model import AnimationConfig, AnimationTask, losses
+from stages.animation.params import AnimationParams
 from stages.animation.scores import latent_spectrum, noise_floor
+from stages.animation.training import train_splits
 from stages.learning.trainer import CHECKPOINT, TrainConfig, train
 
 LATENT, LABELS, REST = 6, 5, 4
@@ -80,11 +91,48 @@ ORDERS = [[0, 1, 2], [2, 0, 3], [1, 3, 0], [3, 2, 1], [0, 3, 1, 2]]
 def toy_data(context: str = "next"):
     scripts, latents = zip(*(toy_sequence(o) for o in ORDERS))
     s = steps(list(scripts), list(latents), list(range(len(ORDERS))))
-    data = tuple(torch.from_numpy(a) for a in (s.z, s.timestamp, s.label, s.next_label, s.style, s.target_z,
-                                               s.target_timestamp))
+    data = tuple(torch.from_numpy(a) for a in s.arrays())
     config = AnimationConfig(latent=LATENT, labels=LABELS, styles=len(ORDERS), feature=32, label_embedding=16,
                              context=context, style_weight=0.001)
     return scripts, latents, data, config
+
+
+def test_training_windows_chain_consecutive_steps_of_each_script():
+    scripts, latents = zip(*(toy_sequence(o) for o in ORDERS[:2]))
+    one, three = steps(list(scripts), list(latents), [0, 1]), steps(list(scripts), list(latents), [0, 1], window=3)
+    frames = [len(s.frames) for s in scripts]
+    assert len(one.z) == sum(f - 1 for f in frames) and len(three.z) == sum(f - 3 for f in frames)
+    assert three.timestamp.shape == (len(three.z), 3) and three.target_z.shape == (len(three.z), 3, LATENT)
+    row = frames[0] - 3 + 5  # the second script's window from its frame 5
+    np.testing.assert_array_equal(three.z[row], latents[1][5])
+    np.testing.assert_array_equal(three.target_z[row], latents[1][6:9])
+    np.testing.assert_array_equal(three.label[row], scripts[1].label[5:8])
+    np.testing.assert_allclose(three.target_timestamp[row], scripts[1].target_timestamp[5:8], rtol=1e-6)
+    assert three.style[row] == 1
+    # a window of one step is a row of one-step training
+    np.testing.assert_array_equal(one.target_z[:, 0], np.concatenate([z[1:] for z in latents]))
+    assert len(steps(list(scripts), list(latents), [0, 1], window=max(frames)).z) == 0
+
+
+def test_a_window_feeds_the_network_its_own_latent_after_the_first_step():
+    scripts, latents, _, config = toy_data()
+    s = steps(list(scripts), list(latents), list(range(len(ORDERS))), window=2)
+    batch = tuple(torch.from_numpy(a) for a in s.arrays())
+    torch.manual_seed(0)
+    net = AnimationTask(config).models()["animation"].eval()
+    z, ts, lab, nxt, sid, target, target_ts = batch
+    with torch.no_grad():
+        out = losses(config, net, batch)
+        style = net.style_vectors(sid)
+        _, b1 = net(z, ts[:, 0], lab[:, 0], nxt[:, 0], style)
+        _, b2 = net(b1[:, :-1], ts[:, 1], lab[:, 1], nxt[:, 1], style)
+    first, second = ((b1[:, :-1] - target[:, 0]) ** 2).mean(), ((b2[:, :-1] - target[:, 1]) ** 2).mean()
+    assert float(out["z_rmse_b_1"]) == pytest.approx(float(first.sqrt()), rel=1e-5)
+    assert float(out["z_rmse_b"]) == pytest.approx(float(((first + second) / 2).sqrt()), rel=1e-5)
+    # fed the recorded latent instead, the second step would score differently
+    with torch.no_grad():
+        _, forced = net(target[:, 0], ts[:, 1], lab[:, 1], nxt[:, 1], style)
+    assert abs(float(((forced[:, :-1] - target[:, 1]) ** 2).mean()) - float(second)) > 1e-4
 
 
 @pytest.fixture(scope="module")
@@ -100,9 +148,9 @@ def test_the_network_overfits_a_few_sequences(trained):
     net, scripts, latents, data = trained
     with torch.no_grad():
         z, ts, lab, nxt, sid, target, target_ts = data
-        _, b = net(z, ts, lab, nxt, net.style_vectors(sid))
-    assert float(((b[:, :-1] - target) ** 2).mean().sqrt()) < 0.05  # latents spread about 1
-    assert float(((b[:, -1] - target_ts) ** 2).mean().sqrt()) < 0.03
+        _, b = net(z, ts[:, 0], lab[:, 0], nxt[:, 0], net.style_vectors(sid))
+    assert float(((b[:, :-1] - target[:, 0]) ** 2).mean().sqrt()) < 0.05  # latents spread about 1
+    assert float(((b[:, -1] - target_ts[:, 0]) ** 2).mean().sqrt()) < 0.03
     # fed its own output with the true timing, from the recorded first frame, it stays on the recorded path
     styles = net.styles.weight.detach().numpy()
     for i, (script, z_true) in enumerate(zip(scripts, latents)):
@@ -166,14 +214,34 @@ def test_training_resumes_exactly_with_a_decaying_learning_rate(tmp_path: Path):
         assert torch.equal(v, resumed.models["animation"].state_dict()[k]), k
 
 
+def test_the_splits_train_the_same_networks_in_one_process_or_two(tmp_path: Path):
+    scripts, latents = zip(*(toy_sequence(o) for o in ORDERS))
+    corpus = Corpus([f"s{i}" for i in range(len(ORDERS))], ["speech"] * len(ORDERS), ["t"] * len(ORDERS),
+                    list(scripts), list(latents), [])
+    tests = [np.isin(np.arange(len(ORDERS)), held) for held in ([4], [1])]
+    p = AnimationParams(feature=16, label_embedding=8, epochs=3, batch_size=8, patience=3, window=2, splits=2)
+    done: list[tuple[int, str]] = []
+    one = train_splits(corpus, tests, [0, 1], p.model_copy(update={"workers": 1}), LABELS,
+                       [tmp_path / "one" / str(k) for k in range(2)], lambda k, c, r, s: done.append((k, c)))
+    two = train_splits(corpus, tests, [0, 1], p, LABELS, [tmp_path / "two" / str(k) for k in range(2)])
+    assert sorted(done) == [(0, "current"), (0, "next"), (1, "current"), (1, "next")]
+    for a, b in zip(one, two):
+        assert np.array_equal(a.test, b.test) and a.results.keys() == {"next", "current"} == b.results.keys()
+        for context in ("next", "current"):
+            for name, value in a.network(context).state_dict().items():
+                assert torch.equal(value, b.network(context).state_dict()[name]), (context, name)
+    # each split's networks are its own: the held-out sequence and the seed differ
+    assert not torch.equal(one[0].network().lift.weight, one[1].network().lift.weight)
+
+
 def test_current_only_network_ignores_the_next_label():
     _, _, data, config = toy_data("current")
     torch.manual_seed(0)
     net = AnimationTask(config).models()["animation"].eval()
     z, ts, lab, nxt, sid, _, _ = data
     with torch.no_grad():
-        a = net(z, ts, lab, nxt, net.style_vectors(sid))[1]
-        b = net(z, ts, lab, (nxt + 1) % LABELS, net.style_vectors(sid))[1]
+        a = net(z, ts[:, 0], lab[:, 0], nxt[:, 0], net.style_vectors(sid))[1]
+        b = net(z, ts[:, 0], lab[:, 0], (nxt[:, 0] + 1) % LABELS, net.style_vectors(sid))[1]
     assert torch.equal(a, b)
 
 

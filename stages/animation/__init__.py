@@ -35,7 +35,7 @@ def run(ctx: StageContext) -> None:
     from .params import AnimationParams
     from .report import write_report
     from .scores import mouth_error_mm, noise_floor, rmse, test_figures
-    from .training import train_split
+    from .training import train_splits
 
     p = AnimationParams.model_validate(ctx.params)
     labelled = LabelledTakes.load(ctx.inputs["annotations"].path)
@@ -62,13 +62,22 @@ def run(ctx: StageContext) -> None:
     if not test.any():
         raise UserError(f"animation: the test split is empty: {len(corpus.ids)} sequences, no kind has two to split")
     runs = ["next", "current"] if p.ablation else ["next"]
-    progress = ctx.progress.start(p.epochs * len(runs), "train")
+    seeds = [p.seed + k for k in range(p.splits)]
+    tests = [test] + [split_sequences(corpus.kinds, [set(s.label.tolist()) for s in corpus.scripts], p.test_fraction,
+                                      seed) for seed in seeds[1:]]
+    for k, (seed, held_out) in enumerate(zip(seeds, tests)):
+        ctx.log.info("split %d of %d (seed %d): %d held-out sequences", k + 1, p.splits, seed, int(held_out.sum()))
+    progress = ctx.progress.start(len(seeds) * len(runs), "train")
 
-    def on_epoch(context: str, epoch: int, epochs: int, figures: dict[str, float]) -> None:
-        progress.description = f"train ({context}) test z_rmse {figures['val_z_rmse_b']:.3f}"
-        progress.advance(runs.index(context) * p.epochs + epoch - progress.done)
+    def on_done(k: int, context: str, result, seconds: float) -> None:
+        best = result.history[result.best_epoch - 1]["val"] if result.best_epoch else {}
+        ctx.log.info("split %d (%s): %d epochs, %s at epoch %d, test z_rmse %.4f, %.1f s", k + 1, context,
+                     len(result.history), result.stopped, result.best_epoch, best.get("z_rmse_b", float("nan")), seconds)
+        progress.description = f"train: split {k + 1} ({context}) done"
+        progress.advance(1)
 
-    split = train_split(corpus, test, p, len(labels), p.seed, ctx.work_dir, log=ctx.log.info, progress=on_epoch)
+    split, *others = train_splits(corpus, tests, seeds, p, len(labels),
+                                  [ctx.work_dir] + [ctx.work_dir / f"split{k}" for k in range(1, p.splits)], on_done)
     norm, zn, style_of, results, seconds = split.norm, split.zn, split.style_of, split.results, split.seconds
     train_idx, test_idx, train_data, test_data = split.train_idx, split.test_idx, split.train_data, split.test_data
     net = split.network()
@@ -76,7 +85,7 @@ def run(ctx: StageContext) -> None:
 
     def onestep_rmse(model, data: tuple[torch.Tensor, ...]) -> float:
         with torch.no_grad():
-            return float(losses(model.config, model.eval(), data)["z_rmse_b"])
+            return float(losses(model.config, model.eval(), data)["z_rmse_b_1"])
 
     def weights_of(z: np.ndarray) -> np.ndarray:
         """One sequence's PCA weights (T, K) from its normalised latents."""
@@ -93,8 +102,8 @@ def run(ctx: StageContext) -> None:
     tracked = tracked_weights(test_idx)
     predicted = {c: split.decoded(corpus, test_idx, c) for c in runs}
     metrics = {
-        "sequences": len(corpus.ids), "sequences_test": int(test.sum()), "steps_train": len(train_data[0]),
-        "steps_test": len(test_data[0]), "skipped": len(corpus.skipped),
+        "sequences": len(corpus.ids), "sequences_test": int(test.sum()), "steps_train": sum(len(corpus.scripts[i].frames) - 1 for i in train_idx),
+        "steps_test": sum(len(corpus.scripts[i].frames) - 1 for i in test_idx), "windows_train": len(train_data[0]), "skipped": len(corpus.skipped),
         "rmse_train": rmse(split.decoded(corpus, train_idx, own_style=True), [zn[i] for i in train_idx]),
         **test_figures(predicted, truth_test, weights_of, tracked, face.x0, face.basis, face.landmarks),
         "rmse_test_onestep": onestep_rmse(net, test_data),
@@ -108,7 +117,7 @@ def run(ctx: StageContext) -> None:
         alone = results["current"].models["animation"]
         metrics.update({"rmse_test_onestep_current_only": onestep_rmse(alone, test_data),
                         "train_seconds_current_only": seconds["current"]})
-    metrics.update(_other_splits(corpus, p, len(labels), ctx, metrics, face, tracked_weights, vae))
+    metrics.update(_split_means(corpus, others, p, ctx, metrics, face, tracked_weights, vae))
     # the network's own timing against the annotation's, on the held-out sequences
     true_durations, free_durations = [], []
     started, steps_run = time.perf_counter(), 0
@@ -132,31 +141,24 @@ def run(ctx: StageContext) -> None:
     write_report(ctx, p, corpus, zn, test, predicted, results, vae, norm, labels, styles, style_of)
 
 
-def _other_splits(corpus, p, n_labels: int, ctx: StageContext, first: dict, face, tracked_weights, vae) -> dict:
-    """The test figures over `p.splits` seeded splits (seed, seed + 1, ...; the first is the stage's own): their means
-    (`*_splits`; each split's in the log), so that "the network beats the ablation" is not one draw of 7 sequences."""
+def _split_means(corpus, others: list, p, ctx: StageContext, first: dict, face, tracked_weights, vae) -> dict:
+    """The test figures over the stage's own split (`first`'s) and the `others` (training.SplitRun of seeds
+    seed + 1, ...): their means (`*_splits`; each split's in the log), so that "the network beats the ablation" is not
+    one draw of 7 sequences."""
     import numpy as np
 
-    from .data import split_sequences
     from .scores import CONTEXT_SUFFIX, test_figures
-    from .training import train_split
 
     runs = ["next", "current"] if p.ablation else ["next"]
     per_split = {f"{name}{CONTEXT_SUFFIX[c]}": [first[f"{name}{CONTEXT_SUFFIX[c]}"]]
                  for c in runs for name in ("rmse_test", "mouth_err_mm_test")}
-    progress = ctx.progress.start(p.splits - 1, "other test splits")
-    for k in range(1, p.splits):
-        seed = p.seed + k
-        test = split_sequences(corpus.kinds, [set(s.label.tolist()) for s in corpus.scripts], p.test_fraction, seed)
-        ctx.log.info("split %d of %d (seed %d): %d held-out sequences", k + 1, p.splits, seed, int(test.sum()))
-        run = train_split(corpus, test, p, n_labels, seed, ctx.work_dir / f"split{k}", log=ctx.log.info)
+    for run in others:
         idx = run.test_idx
         figures = test_figures({c: run.decoded(corpus, idx, c) for c in runs}, [run.zn[i] for i in idx],
                                lambda z, norm=run.norm: vae.decode(norm.invert(z))[1], tracked_weights(idx),
                                face.x0, face.basis, face.landmarks)
         for name, value in figures.items():
             per_split[name].append(value)
-        progress.advance(1)
     for name, values in per_split.items():
         ctx.log.info("%s on each split: %s", name, " ".join(f"{v:.3f}" for v in values))
     return {"splits": p.splits, **{f"{name}_splits": float(np.mean(values)) for name, values in per_split.items()}}

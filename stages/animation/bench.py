@@ -50,7 +50,8 @@ def animation_benchmarks() -> list[Result]:
     return [
         {"name": f"animation.train_seconds.{preset}", "value": metrics["train_seconds"], "unit": "s",
          "details": {"epochs": metrics["epochs"], "best_epoch": metrics["best_epoch"], "steps_train": metrics["steps_train"],
-                     "budget_s": 180, "note": "measured by the stage in the run that made the artifact, 2 torch threads"}},
+                     "budget_s": 180, "windows_train": metrics.get("windows_train"),
+                     "note": "measured by the stage in the run that made the artifact, one torch thread"}},
         {"name": f"animation.train_seconds_current_only.{preset}", "value": metrics.get("train_seconds_current_only"),
          "unit": "s", "details": {"note": "the ablation, trained in the same stage"}},
         {"name": f"animation.decode_steps_per_s.{preset}", "value": steps / seconds, "unit": "steps/s",

@@ -5,7 +5,8 @@ A sequence's *script* is its segments (start, end, label id), contiguous, with t
 Frame by frame a script gives the current label, the next segment's label (the rest label after the last) and
 the time-stamp: (t - a) / n in the segment [a, a + n) that holds frame t, so 0 on its first frame. A training
 step goes from frame t to t + 1: input (z_t, tau_t, label_t, next_t, style), target (z_{t+1}, (t + 1 - a) / n),
-whose time-stamp reaches 1 exactly where the next frame opens a new segment: the decoder's cue to move on.
+whose time-stamp reaches 1 exactly where the next frame opens a new segment: the decoder's cue to move on. A training
+window chains K such steps, the network's own latent fed back after the first.
 """
 
 from __future__ import annotations
@@ -108,34 +109,51 @@ def split_sequences(kinds: list[str], labels: list[set[int]], fraction: float, s
 
 @dataclass(frozen=True)
 class Steps:
-    """Training steps (rows) of many scripts: inputs at frame t, targets at t + 1."""
+    """Training windows (rows) of many scripts: K consecutive steps from frame t, the latent given at t only.
+
+    The network is run K steps from z_t, fed its own predicted latent after the first (as decoding does), with
+    the script's labels and time-stamps; K = 1 is one-step (teacher-forced) training."""
 
     z: np.ndarray  # (N, L) normalised latent at t
-    timestamp: np.ndarray  # (N,)
-    label: np.ndarray  # (N,)
-    next_label: np.ndarray  # (N,)
+    timestamp: np.ndarray  # (N, K) at t .. t + K - 1
+    label: np.ndarray  # (N, K)
+    next_label: np.ndarray  # (N, K)
     style: np.ndarray  # (N,) style id (-1: none, the zero style)
-    target_z: np.ndarray  # (N, L)
-    target_timestamp: np.ndarray  # (N,)
+    target_z: np.ndarray  # (N, K, L) at t + 1 .. t + K
+    target_timestamp: np.ndarray  # (N, K)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The fields in the order AnimationTask's batches hold them."""
+        return (self.z, self.timestamp, self.label, self.next_label, self.style, self.target_z, self.target_timestamp)
 
 
-def steps(scripts: list[Script], latents: list[np.ndarray], style_ids: list[int]) -> Steps:
-    """Every step t -> t + 1 of each script; latents[i] is script i's (T, L) normalised latents."""
-    def cat(parts: list[np.ndarray]) -> np.ndarray:
-        return np.concatenate(parts) if parts else np.zeros(0)
-
+def steps(scripts: list[Script], latents: list[np.ndarray], style_ids: list[int], window: int = 1) -> Steps:
+    """Every window of `window` steps (t -> t + 1 .. t + window) inside each script; latents[i] is script i's (T, L)
+    normalised latents. A script of `window` frames or fewer gives none."""
+    if window < 1:
+        raise ValueError(f"a training window is >= 1 steps, not {window}")
     z, ts, lab, nxt, sty, tz, tts = ([] for _ in range(7))
     for script, lat, sid in zip(scripts, latents, style_ids):
-        z.append(lat[:-1])
-        tz.append(lat[1:])
-        ts.append(script.timestamp[:-1])
-        tts.append(script.target_timestamp[:-1])
-        lab.append(script.label[:-1])
-        nxt.append(script.next_label[:-1])
-        sty.append(np.full(len(script.frames) - 1, sid))
-    return Steps(cat(z).astype(np.float32), cat(ts).astype(np.float32), cat(lab).astype(np.int64),
-                 cat(nxt).astype(np.int64), cat(sty).astype(np.int64), cat(tz).astype(np.float32),
-                 cat(tts).astype(np.float32))
+        n = len(script.frames) - window  # window starts
+        if n <= 0:
+            continue
+        at = np.arange(n)[:, None] + np.arange(window)[None, :]  # (n, K) the input frame of each step
+        z.append(lat[:n])
+        tz.append(lat[at + 1])
+        ts.append(script.timestamp[at])
+        tts.append(script.target_timestamp[at])
+        lab.append(script.label[at])
+        nxt.append(script.next_label[at])
+        sty.append(np.full(n, sid))
+    if not z:
+        dim = latents[0].shape[1] if latents else 0
+        return Steps(np.zeros((0, dim), np.float32), np.zeros((0, window), np.float32), np.zeros((0, window), np.int64),
+                     np.zeros((0, window), np.int64), np.zeros(0, np.int64), np.zeros((0, window, dim), np.float32),
+                     np.zeros((0, window), np.float32))
+    return Steps(np.concatenate(z).astype(np.float32), np.concatenate(ts).astype(np.float32),
+                 np.concatenate(lab).astype(np.int64), np.concatenate(nxt).astype(np.int64),
+                 np.concatenate(sty).astype(np.int64), np.concatenate(tz).astype(np.float32),
+                 np.concatenate(tts).astype(np.float32))
 
 
 @dataclass(frozen=True)

@@ -97,25 +97,38 @@ class AnimationNet(nn.Module):
 
 
 def losses(config: AnimationConfig, net: AnimationNet, batch: tuple[Tensor, ...]) -> dict[str, Tensor]:
+    """Squared errors of both heads over a batch of training windows (data.Steps): the network run through each
+    window's K steps from its first latent (noised in training), fed head B's latent after each step, as decoding
+    does, with the gradient through the chain. The "_1" figures are the first step's alone: the one-step error."""
     z, ts, label, nxt, style_id, target_z, target_ts = batch
     if net.training and config.input_noise > 0:
         z = z + config.input_noise * torch.randn_like(z)
     style = net.style_vectors(style_id)
-    a, b = net(z, ts, label, nxt, style)
     out: dict[str, Tensor] = {}
     total = torch.zeros((), device=z.device)
-    for name, pred in (("a", a), ("b", b)):
-        z_mse = ((pred[:, :-1] - target_z) ** 2).mean()
-        t_mse = ((pred[:, -1] - target_ts) ** 2).mean()
-        total = total + z_mse + config.timestamp_weight * t_mse
-        out[f"z_rmse_{name}"], out[f"t_rmse_{name}"] = z_mse.detach().sqrt(), t_mse.detach().sqrt()
+    sums = {f"{q}_{name}": torch.zeros((), device=z.device) for q in ("z", "t") for name in ("a", "b")}
+    window = ts.shape[1]
+    for k in range(window):
+        a, b = net(z, ts[:, k], label[:, k], nxt[:, k], style)
+        for name, pred in (("a", a), ("b", b)):
+            z_mse = ((pred[:, :-1] - target_z[:, k]) ** 2).mean()
+            t_mse = ((pred[:, -1] - target_ts[:, k]) ** 2).mean()
+            total = total + (z_mse + config.timestamp_weight * t_mse) / window
+            sums[f"z_{name}"] = sums[f"z_{name}"] + z_mse.detach() / window
+            sums[f"t_{name}"] = sums[f"t_{name}"] + t_mse.detach() / window
+            if k == 0:
+                out[f"z_rmse_{name}_1"] = z_mse.detach().sqrt()
+        z = b[:, :-1]
+    for name in ("a", "b"):
+        out[f"z_rmse_{name}"], out[f"t_rmse_{name}"] = sums[f"z_{name}"].sqrt(), sums[f"t_{name}"].sqrt()
     out["style"] = (style**2).sum(dim=1).mean()
     out["total"] = total + config.style_weight * out["style"]
     return out
 
 
 class AnimationTask:
-    """The network as a trainer Task (stages.learning.trainer): batches are Steps' arrays as tensors."""
+    """The network as a trainer Task (stages.learning.trainer): batches are Steps' arrays (data.Steps.arrays) as
+    tensors."""
 
     def __init__(self, config: AnimationConfig) -> None:
         self.config = config

@@ -14,6 +14,9 @@ class AnimationParams(BaseModel):
     timestamp_weight: float = Field(1.0, ge=0, description="weight of the time-stamp's squared error beside the latent's")
     input_noise: float = Field(0.5, ge=0, description="std of the noise added to the input latent in training: decoding "
                                "feeds the network its own, imperfect, predictions")
+    window: int = Field(4, ge=1, description="steps per training window: the network is run through each window fed its "
+                        "own predicted latent after the first (1: one-step training); early stopping scores the test "
+                        "sequences' windows the same way")
     rest_label: str = Field("<idle>", description="the label of the unannotated rest around a sequence (a label of the table)")
     context_frames: int = Field(6, ge=0, description="rest frames before and after each sequence that it trains on")
     test_fraction: float = Field(0.25, gt=0, lt=1, description="whole sequences held out for the test, per kind")
@@ -26,6 +29,6 @@ class AnimationParams(BaseModel):
     patience: int = Field(25, ge=1, description="early stopping: epochs without a better test loss")
     ablation: bool = Field(True, description="also train the current-label-only network (the paper's Fig. 7)")
     seed: int = Field(0)
-    threads: int = Field(2, ge=1, description="torch threads")
+    workers: int = Field(2, ge=1, description="trainings run side by side, each in its own process at one torch thread")
     samples: int = Field(3, ge=1, description="held-out sequences drawn in the report's trajectories")
     style_grid: list[str] = Field(["A", "<smile>"], description="labels of the report's style grid (paper Fig. 8)")

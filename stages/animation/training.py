@@ -1,12 +1,15 @@
-"""One training of the animation networks on one test split of the annotated sequences: the normalisation of the
-training latents, the training steps, AnimationNet with the next label and the current-label-only ablation through
-the shared trainer, and the held-out sequences decoded with their true timing. The stage runs it on its own split
-and again on further seeded splits, whose means it reports beside (7 held-out sequences make one split noisy)."""
+"""The trainings of the animation networks on seeded test splits of the annotated sequences: per split the
+normalisation of the training latents and the training windows, AnimationNet with the next label and the
+current-label-only ablation through the shared trainer, and the held-out sequences decoded with their true timing.
+The stage's own split gives the artifact's network; the further splits give the means it reports beside (7 held-out
+sequences make one split noisy). The trainings run side by side in worker processes."""
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -54,14 +57,9 @@ class SplitRun:
                               else None).z for i in idx]
 
 
-def train_split(corpus: Corpus, test: np.ndarray, p: AnimationParams, n_labels: int, seed: int, work_dir: Path,
-                log: Callable[[str], None] | None = None,
-                progress: Callable[[str, int, int, dict[str, float]], None] | None = None) -> SplitRun:
-    """Both networks trained on the sequences not in `test`, early-stopped on those in it, deterministic from `seed`;
-    checkpoints in work_dir/<next|current>. progress(context, epoch, epochs, losses) after each epoch."""
-    from pipeline.errors import UserError
-    from stages.learning.trainer import TrainConfig, train
-
+def prepare_split(corpus: Corpus, test: np.ndarray, window: int) -> SplitRun:
+    """A split's data before training: the normalisation of its training latents, every sequence normalised by it,
+    the training sequences' style rows, and both sides as windows of `window` steps (data.steps)."""
     train_idx = np.flatnonzero(~test)
     norm = LatentNormalisation.fit(np.concatenate([corpus.latents[i] for i in train_idx]))
     zn = [norm.apply(z) for z in corpus.latents]
@@ -69,25 +67,67 @@ def train_split(corpus: Corpus, test: np.ndarray, p: AnimationParams, n_labels: 
     style_of[train_idx] = np.arange(len(train_idx))
 
     def tensors(idx: np.ndarray) -> tuple[torch.Tensor, ...]:
-        s = steps([corpus.scripts[i] for i in idx], [zn[i] for i in idx], [int(style_of[i]) for i in idx])
-        return tuple(torch.from_numpy(a) for a in (s.z, s.timestamp, s.label, s.next_label, s.style, s.target_z,
-                                                   s.target_timestamp))
+        s = steps([corpus.scripts[i] for i in idx], [zn[i] for i in idx], [int(style_of[i]) for i in idx], window)
+        return tuple(torch.from_numpy(a) for a in s.arrays())
 
-    train_data, test_data = tensors(train_idx), tensors(np.flatnonzero(test))
+    return SplitRun(test, norm, zn, style_of, tensors(train_idx), tensors(np.flatnonzero(test)), {}, {})
+
+
+def train_network(split: SplitRun, context: str, latent: int, p: AnimationParams, n_labels: int, seed: int,
+                  folder: Path) -> tuple[object, float]:
+    """One network (context "next" or the ablation "current") trained on the split's training windows, early-stopped
+    on its test windows, at one torch thread: deterministic from `seed` wherever it runs. Checkpoints in folder.
+    Returns the trainer's TrainResult and the seconds it took."""
+    from stages.learning.trainer import TrainConfig, train
+
     cfg = TrainConfig(epochs=p.epochs, batch_size=p.batch_size, learning_rate=p.learning_rate, lr_decay=p.lr_decay,
-                      drop_last=True, seed=seed, patience=p.patience, threads=p.threads, device="cpu")
-    results, seconds = {}, {}
-    for context in ["next", "current"] if p.ablation else ["next"]:
-        config = AnimationConfig(latent=corpus.latents[0].shape[1], labels=n_labels, styles=len(train_idx),
-                                 feature=p.feature, label_embedding=p.label_embedding, style_dim=p.style_dim,
-                                 style_weight=p.style_weight, timestamp_weight=p.timestamp_weight, context=context,
-                                 input_noise=p.input_noise)
-        on_epoch = None if progress is None else (
-            lambda epoch, epochs, losses, name=context: progress(name, epoch, epochs, losses))
-        started = time.perf_counter()
-        results[context] = train(AnimationTask(config), train_data, test_data, cfg, work_dir / context, log=log,
-                                 progress=on_epoch)
-        seconds[context] = time.perf_counter() - started
-        if results[context].stopped == "diverged":
-            raise UserError(f"animation: training ({context}) diverged; see the log")
-    return SplitRun(test, norm, zn, style_of, train_data, test_data, results, seconds)
+                      drop_last=True, seed=seed, patience=p.patience, threads=1, device="cpu")
+    config = AnimationConfig(latent=latent, labels=n_labels, styles=int((~split.test).sum()), feature=p.feature,
+                             label_embedding=p.label_embedding, style_dim=p.style_dim, style_weight=p.style_weight,
+                             timestamp_weight=p.timestamp_weight, context=context, input_noise=p.input_noise)
+    started = time.perf_counter()
+    result = train(AnimationTask(config), split.train_data, split.test_data, cfg, folder)
+    return result, time.perf_counter() - started
+
+
+def _train_job(split: SplitRun, context: str, latent: int, p: AnimationParams, n_labels: int, seed: int,
+               folder: Path) -> tuple[object, float]:
+    from stages.learning import set_openmp_spin
+
+    set_openmp_spin()
+    return train_network(split, context, latent, p, n_labels, seed, folder)
+
+
+def train_splits(corpus: Corpus, tests: list[np.ndarray], seeds: list[int], p: AnimationParams, n_labels: int,
+                 folders: list[Path], done: Callable[[int, str, object, float], None] | None = None) -> list[SplitRun]:
+    """Both networks (the ablation where p.ablation) of every split (tests[k], trained from seeds[k], checkpoints in
+    folders[k]/<next|current>), p.workers trainings at a time in their own processes, one torch thread each (the
+    network is small: one thread trains it faster than two, and the figures do not depend on the worker count).
+    done(split, context, result, seconds) as each finishes."""
+    from pipeline.errors import UserError
+
+    splits = [prepare_split(corpus, test, p.window) for test in tests]
+    contexts = ["next", "current"] if p.ablation else ["next"]
+    jobs = [(k, c) for k in range(len(splits)) for c in contexts]
+    latent = corpus.latents[0].shape[1]
+    args = [(splits[k], c, latent, p, n_labels, seeds[k], folders[k] / c) for k, c in jobs]
+    workers = min(p.workers, len(jobs))
+    if workers == 1:
+        outcomes = (train_network(*a) for a in args)
+        finished = ((job, out) for job, out in zip(jobs, outcomes))
+    else:
+        pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+        futures = {pool.submit(_train_job, *a): job for job, a in zip(jobs, args)}
+        finished = ((futures[f], f.result()) for f in as_completed(futures))
+    try:
+        for (k, context), (result, seconds) in finished:
+            if result.stopped == "diverged":
+                raise UserError(f"animation: training ({context}, seed {seeds[k]}) diverged; see its history in "
+                                f"{folders[k] / context}")
+            splits[k].results[context], splits[k].seconds[context] = result, seconds
+            if done is not None:
+                done(k, context, result, seconds)
+    finally:
+        if workers > 1:
+            pool.shutdown(cancel_futures=True)
+    return splits
