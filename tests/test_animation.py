@@ -17,6 +17,7 @@ import torch
 from conftest import facestudio, tiny_variant
 
 from pipeline.checks import CheckSpec, evaluate
+from pipeline.errors import UserError
 from stages.animation.data import (
     Corpus,
     LatentNormalisation,
@@ -31,7 +32,7 @@ from stages.animation.decode import decode_labels, decode_script
 from stages.animation.model import AnimationConfig, AnimationTask, losses
 from stages.animation.params import AnimationParams
 from stages.animation.scores import latent_spectrum, noise_floor
-from stages.animation.training import train_splits
+from stages.animation.training import prepare_split, train_splits
 from stages.learning.trainer import CHECKPOINT, TrainConfig, train
 
 LATENT, LABELS, REST = 6, 5, 4
@@ -112,6 +113,9 @@ def test_training_windows_chain_consecutive_steps_of_each_script():
     # a window of one step is a row of one-step training
     np.testing.assert_array_equal(one.target_z[:, 0], np.concatenate([z[1:] for z in latents]))
     assert len(steps(list(scripts), list(latents), [0, 1], window=max(frames)).z) == 0
+    corpus = Corpus(["a", "b"], ["speech"] * 2, ["t"] * 2, list(scripts), list(latents), [])
+    with pytest.raises(UserError, match=f"no training window of {max(frames)} steps: the longest training sequence has"):
+        prepare_split(corpus, np.array([True, False]), max(frames))
 
 
 def test_a_window_feeds_the_network_its_own_latent_after_the_first_step():
@@ -222,7 +226,7 @@ def test_the_splits_train_the_same_networks_in_one_process_or_two(tmp_path: Path
     p = AnimationParams(feature=16, label_embedding=8, epochs=3, batch_size=8, patience=3, window=2, splits=2)
     done: list[tuple[int, str]] = []
     one = train_splits(corpus, tests, [0, 1], p.model_copy(update={"workers": 1}), LABELS,
-                       [tmp_path / "one" / str(k) for k in range(2)], lambda k, c, r, s: done.append((k, c)))
+                       [tmp_path / "one" / str(k) for k in range(2)], lambda k, c, r, s, log: done.append((k, c)))
     two = train_splits(corpus, tests, [0, 1], p, LABELS, [tmp_path / "two" / str(k) for k in range(2)])
     assert sorted(done) == [(0, "current"), (0, "next"), (1, "current"), (1, "next")]
     for a, b in zip(one, two):

@@ -69,23 +69,26 @@ def run(ctx: StageContext) -> None:
         ctx.log.info("split %d of %d (seed %d): %d held-out sequences", k + 1, p.splits, seed, int(held_out.sum()))
     progress = ctx.progress.start(len(seeds) * len(runs), "train")
 
-    def on_done(k: int, context: str, result, seconds: float) -> None:
+    def on_done(k: int, context: str, result, seconds: float, lines: list[str]) -> None:
+        for line in lines:
+            ctx.log.info("split %d (%s): %s", k + 1, context, line)
         best = result.history[result.best_epoch - 1]["val"] if result.best_epoch else {}
-        ctx.log.info("split %d (%s): %d epochs, %s at epoch %d, test z_rmse %.4f, %.1f s", k + 1, context,
-                     len(result.history), result.stopped, result.best_epoch, best.get("z_rmse_b", float("nan")), seconds)
+        ctx.log.info("split %d (%s): %d epochs, stopped: %s, best epoch %d (test windows' z_rmse %.4f), %.1f s", k + 1,
+                     context, len(result.history), result.stopped, result.best_epoch, best.get("z_rmse_b", float("nan")),
+                     seconds)
         progress.description = f"train: split {k + 1} ({context}) done"
         progress.advance(1)
 
     split, *others = train_splits(corpus, tests, seeds, p, len(labels),
                                   [ctx.work_dir] + [ctx.work_dir / f"split{k}" for k in range(1, p.splits)], on_done)
     norm, zn, style_of, results, seconds = split.norm, split.zn, split.style_of, split.results, split.seconds
-    train_idx, test_idx, train_data, test_data = split.train_idx, split.test_idx, split.train_data, split.test_data
+    train_idx, test_idx, train_data = split.train_idx, split.test_idx, split.train_data
     net = split.network()
     styles = split.styles()
 
     def onestep_rmse(model, data: tuple[torch.Tensor, ...]) -> float:
         with torch.no_grad():
-            return float(losses(model.config, model.eval(), data)["z_rmse_b_1"])
+            return float(losses(model.config, model.eval(), data)["z_rmse_b"])
 
     def weights_of(z: np.ndarray) -> np.ndarray:
         """One sequence's PCA weights (T, K) from its normalised latents."""
@@ -102,11 +105,12 @@ def run(ctx: StageContext) -> None:
     tracked = tracked_weights(test_idx)
     predicted = {c: split.decoded(corpus, test_idx, c) for c in runs}
     metrics = {
-        "sequences": len(corpus.ids), "sequences_test": int(test.sum()), "steps_train": sum(len(corpus.scripts[i].frames) - 1 for i in train_idx),
-        "steps_test": sum(len(corpus.scripts[i].frames) - 1 for i in test_idx), "windows_train": len(train_data[0]), "skipped": len(corpus.skipped),
+        "sequences": len(corpus.ids), "sequences_test": int(test.sum()),
+        "steps_train": sum(len(corpus.scripts[i].frames) - 1 for i in train_idx), "steps_test": len(split.test_steps[0]),
+        "windows_train": len(train_data[0]), "skipped": len(corpus.skipped),
         "rmse_train": rmse(split.decoded(corpus, train_idx, own_style=True), [zn[i] for i in train_idx]),
         **test_figures(predicted, truth_test, weights_of, tracked, face.x0, face.basis, face.landmarks),
-        "rmse_test_onestep": onestep_rmse(net, test_data),
+        "rmse_test_onestep": onestep_rmse(net, split.test_steps),
         "mouth_err_mm_test_vae": mouth_error_mm(face.x0, face.basis, face.landmarks, [weights_of(z) for z in truth_test],
                                                 tracked),
         "latent_noise_floor": noise_floor(zn),
@@ -115,7 +119,7 @@ def run(ctx: StageContext) -> None:
     }
     if p.ablation:
         alone = results["current"].models["animation"]
-        metrics.update({"rmse_test_onestep_current_only": onestep_rmse(alone, test_data),
+        metrics.update({"rmse_test_onestep_current_only": onestep_rmse(alone, split.test_steps),
                         "train_seconds_current_only": seconds["current"]})
     metrics.update(_split_means(corpus, others, p, ctx, metrics, face, tracked_weights, vae))
     # the network's own timing against the annotation's, on the held-out sequences

@@ -12,7 +12,7 @@ from .decode import decode_labels
 GRID = np.linspace(-2, 2, 5)  # style coordinates of the style grid, in both dimensions
 
 
-def _curves(ctx: StageContext, results: dict) -> None:
+def _curves(ctx: StageContext, results: dict, window: int) -> None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
@@ -24,8 +24,8 @@ def _curves(ctx: StageContext, results: dict) -> None:
                 ax.plot(epochs, [h[split][key] for h in result.history], style,
                         color="C0" if context == "next" else "C3",
                         label=f"{names[context]}, {'train' if split == 'train' else 'test'}")
-    axes[0].set_ylabel("latent RMSE (normalised), one step")
-    axes[1].set_ylabel("time-stamp RMSE, one step")
+    axes[0].set_ylabel("latent RMSE (normalised), per window")
+    axes[1].set_ylabel("time-stamp RMSE, per window")
     for ax in axes:
         ax.set_xlabel("epoch")
         ax.set_yscale("log")
@@ -33,7 +33,9 @@ def _curves(ctx: StageContext, results: dict) -> None:
     axes[0].legend(fontsize=7)
     fig.tight_layout()
     ctx.report.image("curves.png", fig, "Training and test error per epoch (paper Fig. 6): the next latent and the next "
-                     "time-stamp, each step given the true previous frame. Test: whole held-out sequences, zero style.")
+                     f"time-stamp, over training windows of {window} steps, the recorded latent given at the first and "
+                     "the network's own fed back after it (one step: the paper's curves). Test: the held-out sequences' "
+                     "windows, zero style.")
     plt.close(fig)
 
 
@@ -202,7 +204,7 @@ def write_report(ctx: StageContext, p, corpus, zn: list[np.ndarray], test: np.nd
             row[f"rmse ({c})"] = round(float(np.sqrt(np.mean((z[j][1:] - zn[i][1:]) ** 2))), 3)
         rows.append(row)
     ctx.report.table(rows, "Held-out sequences")
-    _curves(ctx, results)
+    _curves(ctx, results, p.window)
     _spectrum(ctx, zn)
     _trajectories(ctx, p, corpus, zn, test, predicted, labels)
     _strip(ctx, corpus, zn, test, predicted, vae, norm)
