@@ -16,6 +16,10 @@ from .poses import T_from_R_t, axis_angle_from_R
 
 # OpenCV's distortion vectors by length: k1 k2 p1 p2 [k3 [k4 k5 k6 [s1 s2 s3 s4 [tau_x tau_y]]]]
 ZERO3 = np.zeros(3)
+# from this many points Camera.project computes the lens model in numpy (project_camera_frame): projectPoints works
+# out its Jacobians with respect to every parameter on every call, 4 times numpy's time on a face mesh's 14,624
+# vertices, while under a few hundred points its one call beats numpy's fixed cost (0.02 against 0.09 ms at 68)
+NUMPY_FROM_POINTS = 256
 MODELS = {4: "opencv4", 5: "opencv5", 8: "opencv8", 12: "opencv12", 14: "opencv14"}
 
 
@@ -65,13 +69,20 @@ class Camera:
 
     def project(self, points: np.ndarray, jacobian: bool = False):
         """World points (N, 3) to distorted pixels (N, 2); with jacobian, also d(pixels)/d(points) (N, 2, 3)."""
-        # into the camera frame first: projectPoints with a zero pose needs no rvec (a Rodrigues conversion per call)
         cam = np.asarray(points, dtype=np.float64).reshape(-1, 3) @ self.R.T + self.t
+        if len(self.dist) > 8 or len(cam) < NUMPY_FROM_POINTS:
+            return self._project_opencv(cam, jacobian)
+        px, J_cam = project_camera_frame(cam, self.K, self.dist, jacobian)
+        return px if not jacobian else (px, J_cam @ self.R)
+
+    def _project_opencv(self, cam: np.ndarray, jacobian: bool):
+        """OpenCV's projectPoints of camera-frame points: the thin-prism and tilted models (12 and 14 coefficients),
+        and a few points, where its one call costs less than numpy's many."""
+        # with a zero pose projectPoints needs no rvec (a Rodrigues conversion per call), and its derivative with
+        # respect to the translation is that with respect to the camera-frame point: exact, from the same call
         px, J = cv2.projectPoints(cam.reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)
         if not jacobian:
             return px.reshape(-1, 2)
-        # with a zero pose, the derivative with respect to projectPoints' translation is that with respect to the
-        # camera-frame point: exact, from the same call
         return px.reshape(-1, 2), J[:, 3:6].reshape(len(cam), 2, 3) @ self.R
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
@@ -85,3 +96,37 @@ class Camera:
         criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
         return cv2.undistortPoints(pixels.reshape(-1, 1, 2).astype(np.float64), self.K, self.dist, None, None, None,
                                    criteria).reshape(-1, 2)
+
+
+def project_camera_frame(cam: np.ndarray, K: np.ndarray, dist: np.ndarray, jacobian: bool = False):
+    """Camera-frame points (N, 3) to distorted pixels (N, 2) through OpenCV's lens model of up to 8 coefficients
+    (k1 k2 p1 p2 [k3 [k4 k5 k6]]), computed as cv2.projectPoints computes it (fx, fy, cx, cy of K, no skew; 1 / z
+    taken as 1 at z = 0); with jacobian, also d(pixels)/d(camera-frame point) (N, 2, 3), else None."""
+    if len(dist) > 8:
+        raise ValueError(f"the numpy lens model takes up to 8 coefficients, not {len(dist)}")
+    k1, k2, p1, p2, k3, k4, k5, k6 = np.concatenate([np.asarray(dist, np.float64), np.zeros(8 - len(dist))])
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    z = cam[:, 2]
+    inv_z = 1.0 / np.where(z != 0, z, 1.0)
+    x, y = cam[:, 0] * inv_z, cam[:, 1] * inv_z
+    r2 = x * x + y * y
+    num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    radial = num / den
+    xy = x * y
+    xd = x * radial + 2 * p1 * xy + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * xy
+    px = np.stack([fx * xd + cx, fy * yd + cy], axis=1)
+    if not jacobian:
+        return px, None
+    d_radial = ((k1 + r2 * (2 * k2 + 3 * k3 * r2)) * den - num * (k4 + r2 * (2 * k5 + 3 * k6 * r2))) / den**2
+    J_d = np.empty((len(cam), 2, 2))  # d(pixels)/d(x, y)
+    J_d[:, 0, 0] = fx * (radial + 2 * x * x * d_radial + 2 * p1 * y + 6 * p2 * x)
+    J_d[:, 0, 1] = fx * (2 * xy * d_radial + 2 * p1 * x + 2 * p2 * y)
+    J_d[:, 1, 0] = fy * (2 * xy * d_radial + 2 * p1 * x + 2 * p2 * y)
+    J_d[:, 1, 1] = fy * (radial + 2 * y * y * d_radial + 6 * p1 * y + 2 * p2 * x)
+    J_xy = np.zeros((len(cam), 2, 3))  # d(x, y)/d(camera-frame point)
+    J_xy[:, 0, 0] = J_xy[:, 1, 1] = inv_z
+    J_xy[:, 0, 2] = -x * inv_z
+    J_xy[:, 1, 2] = -y * inv_z
+    return px, J_d @ J_xy

@@ -404,6 +404,33 @@ def test_a_camera_of_twelve_or_fourteen_coefficients_projects_and_unprojects(dis
     assert mrcal_lensmodel(len(dist)) == "LENSMODEL_OPENCV12"  # mrcal's comparison solves the 12 for both
 
 
+@pytest.mark.parametrize("count", [0, 4, 5, 8])
+def test_the_lens_models_up_to_eight_coefficients_project_as_opencv_does(count):
+    """Camera.project computes these in numpy from NUMPY_FROM_POINTS points on (projectPoints works out every
+    parameter's Jacobian on every call): pixels and their Jacobian as OpenCV's projectPoints gives them, and a few
+    points, which go to OpenCV, agree with the same points among many."""
+    from calibration.camera import NUMPY_FROM_POINTS
+
+    rng = np.random.default_rng(count)
+    dist = rng.normal(0, [0.1, 0.05, 0.002, 0.002, 0.01, 0.05, 0.01, 0.005][:count])
+    cam = Camera("c", 640, 480, K, dist, R_from_axis_angle(np.array([0.1, -0.2, 0.05])), np.array([0.05, -0.02, 0.3]))
+    world = rng.normal(0, 0.1, (max(300, NUMPY_FROM_POINTS), 3))
+    ref, J_ref = cv2.projectPoints(world, cam.rvec, cam.t, K, dist)
+    px, J = cam.project(world, jacobian=True)
+    np.testing.assert_allclose(px, ref.reshape(-1, 2), rtol=1e-12, atol=1e-8)
+    np.testing.assert_allclose(cam.project(world), px, rtol=0, atol=0)
+    # projectPoints' derivative with respect to its translation is the one with respect to the camera-frame point
+    np.testing.assert_allclose(J, J_ref[:, 3:6].reshape(-1, 2, 3) @ cam.R, rtol=1e-7, atol=1e-6)
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = 1e-7
+        np.testing.assert_allclose(J[:, :, k], (cam.project(world + d) - cam.project(world - d)) / 2e-7,
+                                   rtol=1e-5, atol=1e-3)
+    few, J_few = cam.project(world[:10], jacobian=True)
+    np.testing.assert_allclose(few, px[:10], rtol=1e-12, atol=1e-8)
+    np.testing.assert_allclose(J_few, J[:10], rtol=1e-7, atol=1e-6)
+
+
 @pytest.mark.parametrize("dist", [PRISM, TILT], ids=["12", "14"])
 def test_exports_hold_twelve_and_fourteen_coefficients(tmp_path, dist):
     from calibration.exports import read_cameras_json, read_opencv_yaml, write_cameras_json, write_opencv_yaml
