@@ -58,13 +58,14 @@ def run(ctx: StageContext) -> None:
     if corpus.skipped:
         ctx.log.warning("%d sequences have frames without a latent (untextured) and are left out: %s",
                         len(corpus.skipped), ", ".join(corpus.skipped))
-    test = split_sequences(corpus.kinds, [set(s.label.tolist()) for s in corpus.scripts], p.test_fraction, p.seed)
+    # the stage's own split (its seed) gives the artifact's network; the others, seed + 1, ..., the means
+    seeds = [p.seed + k for k in range(p.splits)]
+    label_sets = [set(s.label.tolist()) for s in corpus.scripts]
+    tests = [split_sequences(corpus.kinds, label_sets, p.test_fraction, seed) for seed in seeds]
+    test = tests[0]
     if not test.any():
         raise UserError(f"animation: the test split is empty: {len(corpus.ids)} sequences, no kind has two to split")
     runs = ["next", "current"] if p.ablation else ["next"]
-    seeds = [p.seed + k for k in range(p.splits)]
-    tests = [test] + [split_sequences(corpus.kinds, [set(s.label.tolist()) for s in corpus.scripts], p.test_fraction,
-                                      seed) for seed in seeds[1:]]
     for k, (seed, held_out) in enumerate(zip(seeds, tests)):
         ctx.log.info("split %d of %d (seed %d): %d held-out sequences", k + 1, p.splits, seed, int(held_out.sum()))
     progress = ctx.progress.start(len(seeds) * len(runs), "train")

@@ -145,7 +145,7 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
 def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, faces: np.ndarray,
                        landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, fit: FrameFit,
                        term: PhotometricTerm, gamma: float, huber_px: float, iterations: int, image_tolerance: float,
-                       blurs_px: tuple[float, ...], rounds: int, min_noise_px: float = 0.25) -> FrameFit:
+                       blurs_px: tuple[float, ...], rounds: int, min_noise_px: float) -> FrameFit:
     """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine)
     `rounds` alternations of the references (gains, appearances) and a Levenberg-Marquardt solve, which
     stops at a relative decrease of image_tolerance (image noise makes the last digits meaningless)."""
@@ -178,7 +178,7 @@ class ImageTerm:
     blurs_px: tuple[float, ...]
     rounds: int
     tolerance: float
-    min_noise_px: float = 0.25
+    min_noise_px: float  # TrackParams.landmark_noise_px
 
     def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm:
         return PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber)
