@@ -14,20 +14,60 @@ from __future__ import annotations
 import numpy as np
 
 
-def R_from_axis_angle(r: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of axis-angle vectors (..., 3): axis times angle in radians."""
-    from scipy.spatial.transform import Rotation  # here, not at load: scipy.spatial is half a second of every CLI call
+def _skew(v: np.ndarray) -> np.ndarray:
+    """Cross-product matrices (..., 3, 3) of vectors (..., 3): skew(a) @ b = a x b."""
+    K = np.zeros((*v.shape[:-1], 3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return K
 
+
+def R_from_axis_angle(r: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of axis-angle vectors (..., 3): axis times angle in radians (Rodrigues:
+    R = I + sin(a)/a K + (1 - cos(a))/a^2 K^2, K = skew(r), with their series below 1e-4 rad)."""
     r = np.asarray(r, dtype=np.float64)
-    return Rotation.from_rotvec(r.reshape(-1, 3)).as_matrix().reshape(*r.shape[:-1], 3, 3)
+    a2 = (r * r).sum(axis=-1)
+    a = np.sqrt(a2)
+    small = a < 1e-4
+    safe = np.where(small, 1.0, a)
+    sinc = np.where(small, 1 - a2 / 6 + a2 * a2 / 120, np.sin(safe) / safe)
+    cosc = np.where(small, 0.5 - a2 / 24 + a2 * a2 / 720, (1 - np.cos(safe)) / (safe * safe))
+    K = _skew(r)
+    return np.eye(3) + sinc[..., None, None] * K + cosc[..., None, None] * (K @ K)
 
 
 def axis_angle_from_R(R: np.ndarray) -> np.ndarray:
-    """Axis-angle vectors (..., 3), angle in [0, pi], of rotation matrices (..., 3, 3)."""
-    from scipy.spatial.transform import Rotation
-
+    """Axis-angle vectors (..., 3), angle in [0, pi], of rotation matrices (..., 3, 3) (orthonormal to rounding).
+    Through the unit quaternion, computed from the largest of its four components (Shepperd's method, stable at
+    every angle, pi included), then angle 2 atan2(|v|, w) with its series near 0."""
     R = np.asarray(R, dtype=np.float64)
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
+    m = R.reshape(-1, 3, 3)
+    d = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    trace = d.sum(axis=1)
+    pick = np.argmax(np.concatenate([d, trace[:, None]], axis=1), axis=1)  # 0-2: x, y or z largest; 3: w
+    q = np.empty((len(m), 4))  # x, y, z, w
+    for k in range(3):  # the branches of the four candidates, each over all its matrices at once
+        i, j, l = k, (k + 1) % 3, (k + 2) % 3
+        rows = pick == k
+        mm = m[rows]
+        q[rows, i] = 1 - trace[rows] + 2 * mm[:, i, i]
+        q[rows, j] = mm[:, j, i] + mm[:, i, j]
+        q[rows, l] = mm[:, l, i] + mm[:, i, l]
+        q[rows, 3] = mm[:, l, j] - mm[:, j, l]
+    rows = pick == 3
+    mm = m[rows]
+    q[rows, 0] = mm[:, 2, 1] - mm[:, 1, 2]
+    q[rows, 1] = mm[:, 0, 2] - mm[:, 2, 0]
+    q[rows, 2] = mm[:, 1, 0] - mm[:, 0, 1]
+    q[rows, 3] = 1 + trace[rows]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, 3] < 0, -1.0, 1.0)[:, None]
+    v = np.linalg.norm(q[:, :3], axis=1)
+    angle = 2 * np.arctan2(v, q[:, 3])
+    small = angle < 1e-3
+    a2 = angle * angle
+    scale = np.where(small, 2 + a2 / 12 + 7 * a2 * a2 / 2880, angle / np.where(small, 1.0, v))
+    return (q[:, :3] * scale[:, None]).reshape(*R.shape[:-2], 3)
 
 
 def T_from_R_t(R: np.ndarray, t: np.ndarray) -> np.ndarray:

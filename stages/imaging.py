@@ -1,7 +1,8 @@
 """Image measurements shared by track (E_img) and texture: bilinear sampling, and per-camera gains.
 
-`sample_bilinear` weighs in float64 and returns the image's own float type (numpy, not cv2.remap, whose
-fixed-point weights move in steps of 1/32 px: the tracker needs a continuous cost, texture exact colours).
+`sample_bilinear` weighs in float64 and interpolates in the image's own float type or in the one asked for (numpy,
+not cv2.remap, whose fixed-point weights move in steps of 1/32 px: the tracker needs a continuous cost, texture
+exact colours).
 `fit_gains` explains each camera's samples as its gain times a common appearance per point, by alternating
 the two closed forms.
 """
@@ -11,11 +12,15 @@ from __future__ import annotations
 import numpy as np
 
 
-def sample_bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
+def sample_bilinear(image: np.ndarray, px: np.ndarray, dtype: type | None = None) -> np.ndarray:
     """Bilinear samples (M, K) of image (H, W, K) at pixels px (M, 2) (x, y; pixel centres at integers),
-    clamped at the border; NaN where px is not finite. float64 images give float64, others float32."""
-    dtype = np.float64 if image.dtype == np.float64 else np.float32
-    image = np.asarray(image, dtype=dtype)
+    clamped at the border; NaN where px is not finite. The samples and their arithmetic are in `dtype`; by default
+    float64 images give float64, others float32. A float32 image sampled in float64 gives exactly what its float64
+    copy would, without the copy: only the four corners of each sample are converted."""
+    if dtype is None:
+        dtype = np.float64 if image.dtype == np.float64 else np.float32
+    if image.dtype not in (np.float32, np.float64):
+        image = np.asarray(image, dtype=dtype)
     h, w = image.shape[:2]
     px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
     ok = np.isfinite(px).all(axis=1)
@@ -24,8 +29,9 @@ def sample_bilinear(image: np.ndarray, px: np.ndarray) -> np.ndarray:
     x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
     fx, fy = (x - x0).astype(dtype)[:, None], (y - y0).astype(dtype)[:, None]
-    top = image[y0, x0] * (1 - fx) + image[y0, x1] * fx
-    bottom = image[y1, x0] * (1 - fx) + image[y1, x1] * fx
+    corner = lambda yy, xx: image[yy, xx].astype(dtype, copy=False)
+    top = corner(y0, x0) * (1 - fx) + corner(y0, x1) * fx
+    bottom = corner(y1, x0) * (1 - fx) + corner(y1, x1) * fx
     out = top * (1 - fy) + bottom * fy
     out[~ok] = np.nan
     return out

@@ -120,3 +120,22 @@ def test_synthetic_head_pose_is_a_pose6_of_the_face_frame(tiny):
             assert (in_camera[:, 2] > 0.5).all()  # z forward: the face is in front of every camera
             np.testing.assert_allclose(cam.project(truth["landmarks3d"][f]), truth["landmarks2d"][f, ci], atol=1e-9)
 
+
+def test_axis_angle_agrees_with_scipy_near_no_turn_and_a_half_turn():
+    """The numpy conversions against scipy's Rotation, where the formulas need their series (angles down to 1e-12
+    rad) and the quaternion's other branches (angles up to and at pi, where r and -r are the same rotation)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(2)
+    axis = rng.normal(size=(3000, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.concatenate([10 ** rng.uniform(-12, -2, 1000), rng.uniform(0, np.pi, 1000),
+                            np.pi - 10 ** rng.uniform(-12, -2, 990), np.full(10, np.pi)])
+    r = axis * angle[:, None]
+    R = Rotation.from_rotvec(r).as_matrix()
+    np.testing.assert_allclose(R_from_axis_angle(r), R, atol=1e-14)
+    back = axis_angle_from_R(R)
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), angle, atol=1e-12)
+    same = np.minimum(np.abs(back - r).max(axis=1), np.abs(back + r).max(axis=1))  # -r only at pi
+    assert same.max() < 1e-12
+    np.testing.assert_allclose(back[:-10], Rotation.from_matrix(R[:-10]).as_rotvec(), atol=1e-12)

@@ -223,3 +223,40 @@ def test_blend_rmse_scores_the_components_the_cameras_see():
     assert np.all(np.abs(blend["bias"][:3]) < 0.1)
     everything = component_errors(b, truth, None)
     assert everything["seen"].tolist() == [True, True, True, False]
+
+
+def test_photometric_planes_over_the_seen_samples_give_the_whole_images_residuals():
+    """set_blur keeps each camera's planes over the box of the samples it sees (plus the blur's reach): the
+    residuals and Jacobian are those of planes over the whole images, to the bit."""
+    from stages.track.photometric import PhotometricTerm
+
+    # a cap of a 10-cm sphere facing the cameras, as a grid of triangles, and smooth random deformations
+    n = 30
+    u, v = np.meshgrid(np.linspace(-0.8, 0.8, n), np.linspace(-0.8, 0.8, n))
+    x0 = 0.1 * np.stack([np.sin(u) * np.cos(v), np.sin(v), np.cos(u) * np.cos(v)], axis=-1).reshape(-1, 3)
+    ids = np.arange(n * n).reshape(n, n)
+    quads = np.stack([ids[:-1, :-1], ids[:-1, 1:], ids[1:, 1:], ids[1:, :-1]], axis=-1).reshape(-1, 4)
+    faces = np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]])
+    rng = np.random.default_rng(6)
+    basis = np.linalg.qr(rng.normal(size=(3 * n * n, 15)))[0].T.reshape(15, n * n, 3)
+    spread = np.full(15, 0.01)
+    cameras = _cameras(4)
+    samples = np.arange(0, len(x0), 7)
+    images = [_smooth_image(rng) for _ in cameras]
+    pose, b = np.zeros(6), spread * rng.normal(size=15)
+    world, J_world = posed_mesh(x0, basis, pose, b, samples, jacobian=True)
+    results = []
+    for crop in (True, False):
+        term = PhotometricTerm(cameras, images, samples, 1.0, 0.02, 2.0)
+        term.set_visibility(posed_mesh(x0, basis, pose, b), faces)
+        if not crop:
+            term.seen_boxes = []
+        term.set_blur(1.5)
+        term.set_reference(world)
+        results.append(term.residuals(world, J_world))
+        if crop:
+            area = sum((x1 - x0_) * (y1 - y0) for x0_, y0, x1, y1 in filter(None, term.regions))
+            assert area < 0.6 * sum(g.size for g in images)  # the crop is what saves the time
+            assert (term.visible > 0).sum() > 0.3 * term.visible.size
+    for cropped, whole in zip(*results):
+        np.testing.assert_array_equal(cropped, whole)

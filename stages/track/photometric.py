@@ -23,14 +23,15 @@ from stages.visibility import camera_view
 
 
 def image_planes(gray: np.ndarray, sigma: float) -> np.ndarray:
-    """(H, W, 3) float64: the grey image in [0, 1] blurred by sigma (px), and its x and y derivatives (float64, so
-    that samples and their differences keep the precision the Jacobian's checks and the solver's steps need)."""
+    """(H, W, 3) float32: the grey image in [0, 1] blurred by sigma (px), and its x and y derivatives. They are
+    sampled in float64 (`_grey`), so that samples and their differences keep the precision the Jacobian's checks
+    and the solver's steps need."""
     image = gray.astype(np.float32) / 255.0
     if sigma > 0:
         image = cv2.GaussianBlur(image, (0, 0), sigma)
     dx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=3, scale=1 / 8)
     dy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=3, scale=1 / 8)
-    return np.dstack([image, dx, dy]).astype(np.float64)
+    return cv2.merge([image, dx, dy])
 
 
 def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction: float = 0.1,
@@ -59,13 +60,30 @@ class PhotometricTerm:
     sigma: float  # grey-level noise scale of a residual (0-1 units)
     huber: float  # Huber scale of the residual in units of sigma
     min_cos: float = 0.3
-    planes: list[np.ndarray | None] = field(default_factory=list)
+    planes: list[np.ndarray | None] = field(default_factory=list)  # per camera, over its `regions` box
+    seen_boxes: list[tuple[int, int, int, int] | None] = field(default_factory=list)  # x0, y0, x1, y1 of the samples seen
+    regions: list[tuple[int, int, int, int] | None] = field(default_factory=list)  # x0, y0, x1, y1 of the planes
     visible: np.ndarray | None = None  # (C, P) weights in [0, 1]
     gain: np.ndarray | None = None  # (C,)
     appearance: np.ndarray | None = None  # (P,)
 
     def set_blur(self, blur_px: float) -> None:
-        self.planes = [None if g is None else image_planes(g, blur_px) for g in self.gray]
+        """The image planes at this blur, over each camera's region of the samples it sees (a face is a quarter
+        of a frame), with a margin for the blur kernel's reach (4 sigma), Sobel's and bilinear's pixel, and moves
+        of the geometry in the solve of up to 8 px: inside it the planes are those of the whole image. Before
+        `set_visibility`, over the whole images."""
+        margin = int(np.ceil(4 * blur_px)) + 10
+        boxes = self.seen_boxes or [None if g is None else (0, 0, g.shape[1], g.shape[0]) for g in self.gray]
+        self.planes, self.regions = [], []
+        for g, box in zip(self.gray, boxes):
+            if g is None or box is None:
+                self.planes.append(None)
+                self.regions.append(None)
+                continue
+            x0, y0 = max(box[0] - margin, 0), max(box[1] - margin, 0)
+            x1, y1 = min(box[2] + margin, g.shape[1]), min(box[3] + margin, g.shape[0])
+            self.planes.append(image_planes(g[y0:y1, x0:x1], blur_px))
+            self.regions.append((x0, y0, x1, y1))
 
     def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
         """Which camera sees which sample on the posed mesh world (N, 3) with faces on its geometric vertices
@@ -73,14 +91,21 @@ class PhotometricTerm:
         normals = vertex_normals(world, faces)[self.samples]
         points = world[self.samples]
         w = np.zeros((len(self.cameras), len(self.samples)))
+        samples_px = np.zeros((len(self.cameras), len(self.samples), 2))
         for c, cam in enumerate(self.cameras):
             if self.gray[c] is None:
                 continue
             px = cam.project(world)
+            samples_px[c] = px[self.samples]
             view = camera_view(cam, world, faces, points, normals, min_cos=self.min_cos, vertex_px=px,
-                               points_px=px[self.samples])
+                               points_px=samples_px[c])
             w[c] = np.where(view.visible, view.cos, 0.0)  # foreshortened samples blur more: trust them less
         self.visible = w * ((w > 0).sum(axis=0) >= 2)
+        self.seen_boxes = []
+        for c in range(len(self.cameras)):
+            seen = samples_px[c][self.visible[c] > 0]
+            low, high = (np.floor(seen.min(0)), np.ceil(seen.max(0)) + 1) if len(seen) else (None, None)
+            self.seen_boxes.append(None if low is None else (int(low[0]), int(low[1]), int(high[0]), int(high[1])))
 
     def _grey(self, world_samples: np.ndarray, jacobian: bool):
         values = np.zeros((len(self.cameras), len(self.samples), 3))
@@ -92,7 +117,7 @@ class PhotometricTerm:
                 px, J_px[c] = cam.project(world_samples, jacobian=True)
             else:
                 px = cam.project(world_samples)
-            values[c] = sample_bilinear(self.planes[c], px)
+            values[c] = sample_bilinear(self.planes[c], px - self.regions[c][:2], np.float64)
         return values, J_px
 
     def set_reference(self, world_samples: np.ndarray, rounds: int = 3) -> None:
