@@ -47,13 +47,13 @@ def axis_angle_from_R(R: np.ndarray) -> np.ndarray:
     pick = np.argmax(np.concatenate([d, trace[:, None]], axis=1), axis=1)  # 0-2: x, y or z largest; 3: w
     q = np.empty((len(m), 4))  # x, y, z, w
     for k in range(3):  # the branches of the four candidates, each over all its matrices at once
-        i, j, l = k, (k + 1) % 3, (k + 2) % 3
+        i, j, n = k, (k + 1) % 3, (k + 2) % 3
         rows = pick == k
         mm = m[rows]
         q[rows, i] = 1 - trace[rows] + 2 * mm[:, i, i]
         q[rows, j] = mm[:, j, i] + mm[:, i, j]
-        q[rows, l] = mm[:, l, i] + mm[:, i, l]
-        q[rows, 3] = mm[:, l, j] - mm[:, j, l]
+        q[rows, n] = mm[:, n, i] + mm[:, i, n]
+        q[rows, 3] = mm[:, n, j] - mm[:, j, n]
     rows = pick == 3
     mm = m[rows]
     q[rows, 0] = mm[:, 2, 1] - mm[:, 1, 2]
