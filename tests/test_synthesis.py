@@ -98,6 +98,71 @@ def _frames_of(video: Path) -> np.ndarray:
         return np.stack([f.to_ndarray(format="rgb24") for f in container.decode(video=0)])
 
 
+def _quad_scene():
+    """A 50 cm square 1 m in front of a 64 x 48 camera, its texture a chequerboard, as the synthesis renders it."""
+    from calibration.camera import Camera
+    from stages.synthesis.synthesize import Synthesizer
+
+    x0 = np.array([[-0.25, -0.25, 1.0], [0.25, -0.25, 1.0], [0.25, 0.25, 1.0], [-0.25, 0.25, 1.0]])
+    faces = np.array([[0, 2, 1], [0, 3, 2]])  # counter-clockwise as OpenGL sees it through the y-down camera
+    uvs = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    base = np.kron((np.indices((8, 8)).sum(0) % 2)[..., None] * np.ones(3), np.ones((4, 4, 1)))  # (32, 32, 3)
+    K = np.array([[80.0, 0, 31.5], [0, 80.0, 23.5], [0, 0, 1]])
+    camera = Camera("front", 64, 48, K, np.array([-0.3, 0.1, 0.0, 0.0]))
+
+    def decode(latents):
+        return np.full((len(latents), 8, 8, 3), 0.5, np.float32), np.zeros((len(latents), 1))
+
+    synthesizer = Synthesizer(decode, x0, np.zeros((1, 4, 3)), faces, uvs, base, (0.25, 0.25, 0.5, 0.5))
+    return synthesizer, camera
+
+
+def test_the_renderer_keys_its_distortion_maps_by_the_intrinsics_not_the_camera_name():
+    import dataclasses
+
+    from stages.synthesis.synthesize import orbit
+
+    synthesizer, camera = _quad_scene()
+    pose = np.zeros(6)
+    turned = [orbit(camera, pose, np.array([0, 0, 1.0]), np.array([0, 1.0, 0]), a) for a in np.radians([-10, 0, 10])]
+    synthesizer.frames(np.zeros((3, 1)), turned, np.zeros((3, 6)))
+    assert len({c.id for c in turned}) == 3 and len(synthesizer.renderer.views) == 1  # one lens, one map
+    # the same name with another lens: its own map, so the same picture as a renderer that never saw the first
+    other_lens = dataclasses.replace(camera, dist=np.array([0.3, 0.0, 0.0, 0.0]))
+    after = synthesizer.frames(np.zeros((1, 1)), [other_lens], np.zeros((1, 6))).images[0]
+    fresh, _ = _quad_scene()
+    alone = fresh.frames(np.zeros((1, 1)), [other_lens], np.zeros((1, 6))).images[0]
+    first = synthesizer.frames(np.zeros((1, 1)), [camera], np.zeros((1, 6))).images[0]
+    assert len(synthesizer.renderer.views) == 2
+    np.testing.assert_array_equal(after, alone)
+    assert np.abs(after.astype(int) - first.astype(int)).max() > 50  # the lenses bend the chequerboard apart
+
+
+def test_frames_are_posed_and_rendered_on_one_blas_thread(monkeypatch):
+    """OpenBLAS's threads spin after each product and take the cores from the software rasteriser."""
+    from threadpoolctl import threadpool_info
+
+    import stages.synthesis.synthesize as synthesize
+
+    def blas_threads():
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    seen = []
+    posed_mesh = synthesize.posed_mesh
+
+    def recording(*args, **kwargs):
+        seen.append(blas_threads())
+        return posed_mesh(*args, **kwargs)
+
+    monkeypatch.setattr(synthesize, "posed_mesh", recording)
+    synthesizer, camera = _quad_scene()
+    before = blas_threads()
+    frames = synthesizer.frames(np.zeros((2, 1)), [camera, camera], np.zeros((2, 6)))
+    assert seen == [{1}, {1}] and blas_threads() == before
+    assert frames.images.shape == (2, 48, 64, 3) and frames.timing.frames == 2
+    assert frames.images[..., 0].max() - frames.images[..., 0].min() > 200  # the chequerboard is in the picture
+
+
 @pytest.mark.slow
 def test_animate_on_the_tiny_preset(tiny_copy, tmp_path):
     store = str(tiny_copy.store)

@@ -94,7 +94,7 @@ class DistortionView:
     map_y: np.ndarray
 
 
-def distortion_view(camera: Camera, supersample: int) -> DistortionView:
+def distortion_view(camera: Camera) -> DistortionView:
     """Where each pixel of the distorted image lies in an undistorted pinhole image of the same focal length."""
     w, h = camera.width, camera.height
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
@@ -162,7 +162,7 @@ class Renderer:
         self.program["light_dir"].value = [tuple(d) for d in light_dirs]
         self.program["light_weight"].value = tuple(light_weights)
         self.supersample = supersample
-        self.views: dict[str, DistortionView] = {}
+        self.views: dict[tuple, DistortionView] = {}  # by the intrinsics: a turntable's cameras share one view
         self.fbos: dict[tuple[int, int], object] = {}
 
     def mesh(self, faces: np.ndarray, uvs: np.ndarray, texture_rgb: np.ndarray, material: Material,
@@ -179,9 +179,10 @@ class Renderer:
         """An ideal (noise-free) distorted image of the meshes, float RGB in [0, 1], shape (H, W, 3)."""
         import moderngl
 
-        if camera.id not in self.views:
-            self.views[camera.id] = distortion_view(camera, self.supersample)
-        view = self.views[camera.id]
+        intrinsics = (camera.width, camera.height, camera.K.tobytes(), camera.dist.tobytes())
+        if intrinsics not in self.views:
+            self.views[intrinsics] = distortion_view(camera)
+        view = self.views[intrinsics]
         s = self.supersample
         w, h = view.width * s, view.height * s
         fbo = self._fbo(w, h)

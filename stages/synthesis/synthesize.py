@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from calibration.camera import Camera
 from calibration.poses import T_from_pose6
@@ -91,21 +92,28 @@ class Synthesizer:
         timing.decode = time.perf_counter() - t0
         self._gl()
         images = []
-        for k in range(len(latents)):
-            t0 = time.perf_counter()
-            texture = paste(self.base, roi_textures[k], self.roi)
-            t1 = time.perf_counter()
-            self.vertex_data[:, :3] = posed_mesh(self.x0, self.basis, poses[k], weights[k])
-            self.mesh.vbo.write(self.vertex_data.tobytes())
-            t2 = time.perf_counter()
-            self.mesh.set_texture((np.clip(texture, 0, 1) * 255 + 0.5).astype(np.uint8))
-            image = self.renderer.render(cameras[k], [self.mesh], self.background)
-            images.append((np.clip(image, 0, 1) * 255 + 0.5).astype(np.uint8))
-            t3 = time.perf_counter()
-            timing.paste += t1 - t0
-            timing.mesh += t2 - t1
-            timing.render += t3 - t2
-            if timing.first_frame is None:
-                timing.first_frame = t3 - start
+        # one BLAS thread: posing's product would wake OpenBLAS's threads, whose spinning after it takes the
+        # cores from llvmpipe's rasteriser (a frame of the demo: 19 ms of rendering with them, 12 without)
+        with threadpool_limits(limits=1, user_api="blas"):
+            for k in range(len(latents)):
+                images.append(self._frame(roi_textures[k], weights[k], cameras[k], poses[k], timing))
+                if timing.first_frame is None:
+                    timing.first_frame = time.perf_counter() - start
         timing.frames = len(images)
         return Frames(np.stack(images), np.asarray(weights), np.asarray(roi_textures), timing)
+
+    def _frame(self, roi_texture: np.ndarray, weights: np.ndarray, camera: Camera, pose6: np.ndarray,
+               timing: Timing) -> np.ndarray:
+        t0 = time.perf_counter()
+        texture = paste(self.base, roi_texture, self.roi)
+        t1 = time.perf_counter()
+        self.vertex_data[:, :3] = posed_mesh(self.x0, self.basis, pose6, weights)
+        self.mesh.vbo.write(self.vertex_data.tobytes())
+        t2 = time.perf_counter()
+        self.mesh.set_texture((np.clip(texture, 0, 1) * 255 + 0.5).astype(np.uint8))
+        image = (np.clip(self.renderer.render(camera, [self.mesh], self.background), 0, 1) * 255 + 0.5).astype(np.uint8)
+        t3 = time.perf_counter()
+        timing.paste += t1 - t0
+        timing.mesh += t2 - t1
+        timing.render += t3 - t2
+        return image
