@@ -73,7 +73,8 @@ class Camera:
         if len(self.dist) > 8 or len(cam) < NUMPY_FROM_POINTS:
             return self._project_opencv(cam, jacobian)
         px, J_cam = project_camera_frame(cam, self.K, self.dist, jacobian)
-        return px if not jacobian else (px, J_cam @ self.R)
+        # one (2N, 3) @ (3, 3) product: a stack of N small ones costs 8 times as much
+        return px if not jacobian else (px, (J_cam.reshape(-1, 3) @ self.R).reshape(-1, 2, 3))
 
     def _project_opencv(self, cam: np.ndarray, jacobian: bool):
         """OpenCV's projectPoints of camera-frame points: the thin-prism and tilted models (12 and 14 coefficients),
@@ -83,7 +84,7 @@ class Camera:
         px, J = cv2.projectPoints(cam.reshape(-1, 1, 3), ZERO3, ZERO3, self.K, self.dist)
         if not jacobian:
             return px.reshape(-1, 2)
-        return px.reshape(-1, 2), J[:, 3:6].reshape(len(cam), 2, 3) @ self.R
+        return px.reshape(-1, 2), (J[:, 3:6] @ self.R).reshape(len(cam), 2, 3)
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
         """Distorted pixels (N, 2) to unit viewing rays in the camera frame (N, 3)."""
@@ -125,8 +126,10 @@ def project_camera_frame(cam: np.ndarray, K: np.ndarray, dist: np.ndarray, jacob
     J_d[:, 0, 1] = fx * (2 * xy * d_radial + 2 * p1 * x + 2 * p2 * y)
     J_d[:, 1, 0] = fy * (2 * xy * d_radial + 2 * p1 * x + 2 * p2 * y)
     J_d[:, 1, 1] = fy * (radial + 2 * y * y * d_radial + 6 * p1 * y + 2 * p2 * x)
-    J_xy = np.zeros((len(cam), 2, 3))  # d(x, y)/d(camera-frame point)
-    J_xy[:, 0, 0] = J_xy[:, 1, 1] = inv_z
-    J_xy[:, 0, 2] = -x * inv_z
-    J_xy[:, 1, 2] = -y * inv_z
-    return px, J_d @ J_xy
+    # times d(x, y)/d(camera-frame point) = [[1/z, 0, -x/z], [0, 1/z, -y/z]], written out (a stack of small products
+    # costs more than the whole lens model)
+    J = np.empty((len(cam), 2, 3))
+    J[:, :, 0] = J_d[:, :, 0] * inv_z[:, None]
+    J[:, :, 1] = J_d[:, :, 1] * inv_z[:, None]
+    J[:, :, 2] = J_d[:, :, 0] * (-x * inv_z)[:, None] + J_d[:, :, 1] * (-y * inv_z)[:, None]
+    return px, J

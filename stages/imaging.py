@@ -29,9 +29,10 @@ def sample_bilinear(image: np.ndarray, px: np.ndarray, dtype: type | None = None
     x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
     x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
     fx, fy = (x - x0).astype(dtype)[:, None], (y - y0).astype(dtype)[:, None]
+    pixels = image.reshape(h * w, -1)
 
-    def corner(yy: np.ndarray, xx: np.ndarray) -> np.ndarray:
-        return image[yy, xx].astype(dtype, copy=False)
+    def corner(yy: np.ndarray, xx: np.ndarray) -> np.ndarray:  # np.take of flat rows: cheaper than image[yy, xx]
+        return np.take(pixels, yy * w + xx, axis=0).astype(dtype, copy=False)
 
     top = corner(y0, x0) * (1 - fx) + corner(y0, x1) * fx
     bottom = corner(y1, x0) * (1 - fx) + corner(y1, x1) * fx
