@@ -23,7 +23,7 @@ def sample_bilinear(image: np.ndarray, px: np.ndarray, dtype: type | None = None
         image = np.asarray(image, dtype=dtype)
     h, w = image.shape[:2]
     px = np.asarray(px, dtype=np.float64).reshape(-1, 2)
-    ok = np.isfinite(px).all(axis=1)
+    ok = np.isfinite(px[:, 0]) & np.isfinite(px[:, 1])
     x = np.clip(np.where(ok, px[:, 0], 0.0), 0, w - 1)
     y = np.clip(np.where(ok, px[:, 1], 0.0), 0, h - 1)
     x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)

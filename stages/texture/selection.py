@@ -76,7 +76,8 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
     C, F, N = len(cameras), len(faces), len(world)
     normals = face_normals(world, faces)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
-    centroids = (world[faces[:, 0]] + world[faces[:, 1]] + world[faces[:, 2]]) / 3
+    corners = [np.take(world, faces[:, k], axis=0) for k in range(3)]  # np.take: a fraction of fancy indexing's cost
+    centroids = (corners[0] + corners[1] + corners[2]) / 3
     # the triangles' centroids and the vertices tested against one depth buffer per camera: the vertices' views
     # are the seam levelling's (VertexViews)
     points, point_normals = np.concatenate([centroids, world]), np.concatenate([normals, vertex_normals(world, faces)])
@@ -89,7 +90,7 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
         if images[c] is None:
             continue
         px = vertex_px[c] = cam.project(world)
-        p0, p1, p2 = px[faces[:, 0]], px[faces[:, 1]], px[faces[:, 2]]
+        p0, p1, p2 = (np.take(px, faces[:, k], axis=0) for k in range(3))
         # a centroid's or an edge midpoint's image is that of its corners' mean to well under a pixel on a
         # mesh whose triangles span a few pixels: one projection per vertex serves all three
         view = camera_view(cam, world, faces, points, point_normals, min_cos=min_cos, vertex_px=px,
@@ -107,7 +108,8 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
             gy, gx = np.gradient(grey)
             magnitude = np.sqrt(gx**2 + gy**2)[..., None].repeat(3, axis=2)
             quality[ok, c] *= sample_bilinear(magnitude, view.px[:F][ok])[:, 0] + 1e-3
-        colour[:, c] = sample_bilinear(images[c], 0.5 * (px[edge_vertices[:, 0]] + px[edge_vertices[:, 1]])) / gains[c]
+        midpoints = 0.5 * (np.take(px, edge_vertices[:, 0], axis=0) + np.take(px, edge_vertices[:, 1], axis=0))
+        colour[:, c] = sample_bilinear(images[c], midpoints) / gains[c]
     best = quality.max(axis=1, keepdims=True)
     cost = np.where(quality > 0, 1.0 - quality / np.maximum(best, 1e-20), np.inf)
     return FrameTerms(cost, colour, area, VertexViews(seen, vertex_px))
@@ -179,18 +181,18 @@ def solve_window(costs: np.ndarray, colours: np.ndarray, edges: np.ndarray, weig
     edge_nodes = np.concatenate(pairs)
     is_temporal = np.concatenate(kinds)
     colour_row = np.concatenate(where)
-    flat_colours = colours.reshape(W * len(edges), C, 3)
+    flat_colours = colours.reshape(W * len(edges) * C, 3)
+    # a temporal edge has no colour row: row 0 stands in, and np.where below drops what it gives
+    colour_base = np.maximum(colour_row, 0) * C
 
     def pairwise(e: np.ndarray, la: np.ndarray, lb: np.ndarray) -> np.ndarray:
-        out = np.zeros(len(e))
-        t = is_temporal[e]
-        out[t] = weights.temporal * (la[t] != lb[t])
-        s = ~t
-        rows = colour_row[e[s]]
-        diff = flat_colours[rows, la[s]] - flat_colours[rows, lb[s]]
+        # np.take of flat rows: fancy and boolean indexing cost several times as much on these arrays
+        base = np.take(colour_base, e)
+        diff = np.take(flat_colours, base + la, axis=0) - np.take(flat_colours, base + lb, axis=0)
         d = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-        out[s] = weights.smoothness * np.minimum(d, weights.truncation) * (la[s] != lb[s])
-        return out
+        differ = la != lb
+        return np.where(np.take(is_temporal, e), weights.temporal * differ,
+                        weights.smoothness * np.minimum(d, weights.truncation) * differ)
 
     fixed = None
     start = np.argmin(unary, axis=1)
