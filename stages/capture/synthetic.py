@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+from threadpoolctl import threadpool_limits
 
 from calibration.boards import BoardSpec, parse_board
 from calibration.camera import Camera
@@ -210,17 +211,18 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
         pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_renderer,
                                    initargs=(face_rig, spec.supersample))
     try:
-        for take in takes:
-            jobs = [(take, cameras, share, seed, spec, out) for share in shares]
-            rendering = [pool.submit(_render_videos, None, *job) for job in jobs] if pool is not None else []
-            # the take's truth while its videos render (7 ms a frame to pose the head for its landmarks)
-            lm3d = np.stack([head_world(face_rig, take.weights[f], take.pose[f])[face_rig.landmarks]
-                             for f in range(take.frames)])
-            _write_take_truth(gt, out, take, cameras, lm3d, table, spec.script.fps)
-            if pool is None:
-                tick("render", _render_videos((face_rig, renderer, head, albedo), *jobs[0]))
-            for job in as_completed(rendering):
-                tick("render", job.result())
+        with threadpool_limits(limits=1, user_api="blas"):  # this process poses heads beside the render processes
+            for take in takes:
+                jobs = [(take, cameras, share, seed, spec, out) for share in shares]
+                rendering = [pool.submit(_render_videos, None, *job) for job in jobs] if pool is not None else []
+                # the take's truth while its videos render (7 ms a frame to pose the head for its landmarks)
+                lm3d = np.stack([head_world(face_rig, take.weights[f], take.pose[f])[face_rig.landmarks]
+                                 for f in range(take.frames)])
+                _write_take_truth(gt, out, take, cameras, lm3d, table, spec.script.fps)
+                if pool is None:
+                    tick("render", _render_videos((face_rig, renderer, head, albedo), *jobs[0]))
+                for job in as_completed(rendering):
+                    tick("render", job.result())
         T_world_board = board_poses(spec.board_captures, spec.board_tilt_deg, rng, board)
         # the board captures too, in runs of consecutive captures (an image depends on its pose and camera only)
         runs = [list(range(n, min(n + BOARD_RUN, len(T_world_board)))) for n in range(0, len(T_world_board), BOARD_RUN)]
@@ -248,6 +250,9 @@ _RENDER_STATE: tuple | None = None  # a render process's (face rig, renderer, he
 
 def _start_renderer(face_rig: FaceRig, supersample: int) -> None:
     global _RENDER_STATE
+    # one BLAS thread in a render process: OpenBLAS's threads spin after posing the head and take the cores from
+    # llvmpipe's rasteriser (the same bits: posing's products do not depend on the thread count)
+    threadpool_limits(limits=1, user_api="blas")
     renderer = Renderer(supersample=supersample)
     head = renderer.mesh(face_rig.faces, face_rig.uvs, face_rig.albedo, Material(), len(face_rig.vertices),
                          weld=face_rig.weld)
