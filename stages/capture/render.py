@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from calibration.camera import Camera
 from stages.mesh_geometry import vertex_normals
@@ -63,6 +64,14 @@ void main() {
     colour = vec4(base * diffuse + specular * spec, 1.0);
 }
 """
+
+
+def one_blas_thread() -> threadpool_limits:
+    """BLAS on one thread, for a process that poses meshes and renders them here: OpenBLAS's threads keep spinning
+    after a product (posing's blend of the weights) and take the cores from llvmpipe's rasteriser threads (a
+    preview frame of the demo: 19 ms of rendering with them, 12 ms without). The mesh products do not depend on
+    the thread count. As a context manager it limits its block; called alone, the rest of the process."""
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def projection_from_K(K: np.ndarray, width: int, height: int, near: float = 0.05, far: float = 10.0) -> np.ndarray:

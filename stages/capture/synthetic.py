@@ -21,7 +21,6 @@ import cv2
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
-from threadpoolctl import threadpool_limits
 
 from calibration.boards import BoardSpec, parse_board
 from calibration.camera import Camera
@@ -34,7 +33,7 @@ from stages.labels import LabelTable
 
 from .face_rig import CONTROLS, FaceRig, load_face_rig, procedural_head, write_face_rig
 from .performance import ARKIT_CONTROLS, ScriptSpec, Take, build_script, frame_labels
-from .render import Material, Renderer, sensor
+from .render import Material, Renderer, one_blas_thread, sensor
 from .studio import CameraRigSpec, look_at, make_camera_rig
 
 BACKGROUND = (0.36, 0.38, 0.41)
@@ -211,7 +210,7 @@ def render_recording(spec: SyntheticSpec, table: LabelTable, out: Path, seed: in
         pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_renderer,
                                    initargs=(face_rig, spec.supersample))
     try:
-        with threadpool_limits(limits=1, user_api="blas"):  # this process poses heads beside the render processes
+        with one_blas_thread():  # this process poses heads beside the render processes
             for take in takes:
                 jobs = [(take, cameras, share, seed, spec, out) for share in shares]
                 rendering = [pool.submit(_render_videos, None, *job) for job in jobs] if pool is not None else []
@@ -250,9 +249,7 @@ _RENDER_STATE: tuple | None = None  # a render process's (face rig, renderer, he
 
 def _start_renderer(face_rig: FaceRig, supersample: int) -> None:
     global _RENDER_STATE
-    # one BLAS thread in a render process: OpenBLAS's threads spin after posing the head and take the cores from
-    # llvmpipe's rasteriser (the same bits: posing's products do not depend on the thread count)
-    threadpool_limits(limits=1, user_api="blas")
+    one_blas_thread()  # a render process: for good
     renderer = Renderer(supersample=supersample)
     head = renderer.mesh(face_rig.faces, face_rig.uvs, face_rig.albedo, Material(), len(face_rig.vertices),
                          weld=face_rig.weld)

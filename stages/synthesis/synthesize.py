@@ -12,10 +12,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from calibration.camera import Camera
 from calibration.poses import T_from_pose6
+from stages.capture.render import one_blas_thread
 from stages.compositing import FEATHER, feather_mask, frontal_camera, paste, unlit_mesh, unlit_renderer  # noqa: F401
 from stages.facemodel.posing import posed_mesh
 
@@ -92,9 +92,7 @@ class Synthesizer:
         timing.decode = time.perf_counter() - t0
         self._gl()
         images = []
-        # one BLAS thread: posing's product would wake OpenBLAS's threads, whose spinning after it takes the
-        # cores from llvmpipe's rasteriser (a frame of the demo: 19 ms of rendering with them, 12 without)
-        with threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread():
             for k in range(len(latents)):
                 images.append(self._frame(roi_textures[k], weights[k], cameras[k], poses[k], timing))
                 if timing.first_frame is None:
