@@ -171,10 +171,11 @@ stages:
       The auto-regressive animation network (Fig. 4): previous latent and time-stamp, current and next label, a style
       vector per sequence; trained on the vae's latents and the annotations' segments, whole sequences held out; the
       current-label-only ablation beside it; held-out sequences decoded with their true timing, in latents and at the mouth.
-    inputs: [vae, annotations, facemodel, track]
+    inputs: [vae, annotations, facemodel, track, capture]
     select:
       annotations: [sequences.json]
       facemodel: [model.npz]
+      capture: ["ground_truth/**"]  # metrics only: what of the latents the labels cannot drive
     params_model: stages.animation.params:AnimationParams
     checks:
       - {check: "sequences_test > 0", severity: error}

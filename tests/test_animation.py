@@ -31,7 +31,7 @@ from stages.animation.data import (
 from stages.animation.decode import decode_labels, decode_script
 from stages.animation.model import AnimationConfig, AnimationTask, losses
 from stages.animation.params import AnimationParams
-from stages.animation.scores import latent_spectrum, noise_floor
+from stages.animation.scores import independent_floor, latent_spectrum, noise_floor
 from stages.animation.training import prepare_split, train_splits
 from stages.learning.trainer import CHECKPOINT, TrainConfig, train
 
@@ -313,6 +313,8 @@ def test_tiny_preset_animation_end_to_end(tiny):
     blocks = json.loads((folder / "report" / "report.json").read_text())["blocks"]
     assert {"curves.png", "trajectories.png", "strip.png", "styles.png", "style_grid.png"} <= \
         {b["file"] for b in blocks if b["kind"] == "image"}
+    # the synthetic recording's ground truth: the pose and the eyes move the latents, which no label predicts
+    assert 0 < m["rmse_floor_pose_eyes"] < 1.5 and 0 < m["latent_state_explained"] <= 1
 
 
 def test_split_means_are_those_of_runs_with_the_next_seeds(tiny_copy, tmp_path):
@@ -347,3 +349,20 @@ def test_noise_floor_and_spectrum_find_white_noise_beside_smooth_motion():
     assert lag1[0] == pytest.approx(np.cos(2 * np.pi / 80), abs=0.01)
     assert abs(lag1[1]) < 0.1
     assert np.isnan(noise_floor([np.zeros((2, 3))]))
+
+
+def test_independent_floor_is_the_variance_that_the_independent_state_adds():
+    """z = (w0 + 0.5 p0, tanh w1, w2 (1 + 0.3 p1), small noise) with w and p independent standard normals: a predictor
+    that knows w but not p keeps E Var_p z = (0.25 + 0.09) / 4 per element; kernel ridge recovers it (a little below,
+    as a fit shrinks), and a p that moves nothing leaves no floor."""
+    rng = np.random.default_rng(1)
+    n = 600
+    w, p = rng.standard_normal((n, 3)), rng.standard_normal((n, 2))
+    z = np.stack([w[:, 0] + 0.5 * p[:, 0], np.tanh(w[:, 1]), w[:, 2] * (1 + 0.3 * p[:, 1]), 0.1 * rng.standard_normal(n)], 1)
+    independent = np.array([False, False, False, True, True])
+    out = independent_floor(z, np.hstack([w, p]), independent, np.arange(n) % 6)
+    assert out["floor_rmse"] == pytest.approx(np.sqrt((0.25 + 0.09) / 4), rel=0.08)
+    assert out["state_explained"] > 0.97
+    still = z.copy()
+    still[:, 0], still[:, 2] = w[:, 0], w[:, 2]  # p moves nothing now
+    assert independent_floor(still, np.hstack([w, p]), independent, np.arange(n) % 6)["floor_rmse"] < 0.05

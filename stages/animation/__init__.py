@@ -138,6 +138,7 @@ def run(ctx: StageContext) -> None:
     metrics.update({"duration_err_frames": float(np.abs(free_d - true_d).mean()) if len(true_d) else float("nan"),
                     "length_ratio_test": float(free_d.sum() / true_d.sum()) if len(true_d) else float("nan"),
                     "decode_steps_per_s": steps_run / elapsed if elapsed > 0 else float("nan")})
+    metrics.update(_floor_figures(ctx, lat, norm))
     ctx.metrics.update(metrics)
     torch.save(net.state_dict(), ctx.out_dir / "model.pt")
     write_index(ctx.out_dir, net.config, norm, labels, p.rest_label, labelled.fps,
@@ -167,3 +168,30 @@ def _split_means(corpus, others: list, p, ctx: StageContext, first: dict, face, 
     for name, values in per_split.items():
         ctx.log.info("%s on each split: %s", name, " ".join(f"{v:.3f}" for v in values))
     return {"splits": p.splits, **{f"{name}_splits": float(np.mean(values)) for name, values in per_split.items()}}
+
+
+def _floor_figures(ctx: StageContext, latents, norm) -> dict[str, float]:
+    """With ground truth: `rmse_floor_pose_eyes`, the least latent RMSE any predictor from the labels can reach, as
+    the synthetic actor's head pose and eyes move independently of them (scores.independent_floor), and
+    `latent_state_explained`, how much of the latents the whole true state (controls, eyes, pose) explains."""
+    import numpy as np
+
+    from stages.ground_truth import ground_truth
+
+    from .scores import independent_floor
+
+    truth = ground_truth(ctx.inputs["capture"].path)
+    if truth is None:
+        return {}
+    state, independent = [], None
+    for take, frames in ((t, latents.frame[latents.take == t]) for t in dict.fromkeys(latents.take.tolist())):
+        gt = truth.take(take)
+        parts = [gt["weights"][frames], gt["pose"][frames]] + ([gt["eyes"][frames]] if "eyes" in gt else [])
+        state.append(np.hstack(parts))
+        independent = np.arange(state[-1].shape[1]) >= gt["weights"].shape[1]
+    order = np.concatenate([np.flatnonzero(latents.take == t) for t in dict.fromkeys(latents.take.tolist())])
+    floor = independent_floor(norm.apply(latents.mu[order]), np.concatenate(state), independent, latents.take[order])
+    ctx.log.info("latents: the true state explains %.2f of their variance (cross-validated); the head pose and eyes, "
+                 "which the labels do not drive, leave any label-driven predictor an RMSE of at least %.3f",
+                 floor["state_explained"], floor["floor_rmse"])
+    return {"rmse_floor_pose_eyes": floor["floor_rmse"], "latent_state_explained": floor["state_explained"]}

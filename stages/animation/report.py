@@ -194,6 +194,11 @@ def write_report(ctx: StageContext, p, corpus, zn: list[np.ndarray], test: np.nd
                 else "") + f"; the vae's own reconstruction of the recorded frames: {m['mouth_err_mm_test_vae']:.2f} mm.",
              f"The network's own timing: {m['duration_err_frames']:.2f} frames mean error per label, total length "
              f"{m['length_ratio_test']:.2f} x the annotated."]
+    if "rmse_floor_pose_eyes" in m:
+        lines.append(f"Ground truth: the head's pose and the eyes, which the actor moves whatever the labels say, leave any "
+                     f"predictor from the labels a latent RMSE of at least **{m['rmse_floor_pose_eyes']:.3f}**; the true "
+                     f"state of the face (controls, eyes, pose) explains {100 * m['latent_state_explained']:.0f} % of the "
+                     "latents' variance, the rest is noise from upstream (docs/stages/animation.md).")
     ctx.report.text("\n\n".join(lines), "Summary")
     rows = []
     test_idx = np.flatnonzero(test)

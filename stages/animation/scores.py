@@ -66,3 +66,51 @@ def test_figures(predicted: dict[str, list[np.ndarray]], truth: list[np.ndarray]
         out["rmse_test" + suffix] = rmse(z, truth)
         out["mouth_err_mm_test" + suffix] = mouth_error_mm(x0, basis, landmarks, [to_weights(q) for q in z], tracked)
     return out
+
+
+def _rbf(a: np.ndarray, b: np.ndarray, lengthscale: float) -> np.ndarray:
+    """exp(-|a - b|^2 / (2 l^2 d)) between the rows of two standardised feature matrices (d features)."""
+    sq = (a**2).sum(axis=1)[:, None] + (b**2).sum(axis=1)[None, :] - 2 * a @ b.T
+    return np.exp(-np.maximum(sq, 0) / (2 * lengthscale**2 * a.shape[1]))
+
+
+def independent_floor(z: np.ndarray, state: np.ndarray, independent: np.ndarray, groups: np.ndarray,
+                      draws: int = 20, seed: int = 0) -> dict[str, float]:
+    """What no predictor from the labels can explain of the latents z (N, L), when some of the face's state (N, S)
+    varies independently of them (independent: (S,) bool; in the synthetic studio the head's pose and the eyes).
+
+    A kernel ridge regression z ~ g(state) (RBF, its lengthscale and ridge chosen by leave-one-group-out, groups
+    (N,) e.g. the takes) models the latents; the variance of g over the independent columns, drawn from their own
+    marginal while the rest stays (the rows' independent columns permuted), is E_rest Var_indep g: a predictor
+    that knows only what the labels drive keeps at least this mean square error, since for each value of the rest
+    the best it can do is g's mean over the independent state. Returns `floor_rmse` (its root), `state_rmse_cv`
+    (g's cross-validated error: what the state explains, the rest is noise or what g misses) and `state_explained`
+    (1 - that error's square / z's variance)."""
+    z = np.asarray(z, np.float64)
+    centred = z - z.mean(axis=0)
+    spread = state.std(axis=0)
+    x = (state - state.mean(axis=0)) / np.where(spread > 0, spread, 1.0)
+    best = (np.inf, 1.0, 1.0)
+    for lengthscale in (0.5, 1.0, 2.0, 4.0):
+        for ridge in (0.01, 0.1, 1.0):
+            err = 0.0
+            for g in np.unique(groups):
+                test = groups == g
+                k = _rbf(x[~test], x[~test], lengthscale)
+                mean = centred[~test].mean(axis=0)
+                alpha = np.linalg.solve(k + ridge * np.eye(len(k)), centred[~test] - mean)
+                err += float(((_rbf(x[test], x[~test], lengthscale) @ alpha + mean - centred[test]) ** 2).sum())
+            if err < best[0]:
+                best = (err, lengthscale, ridge)
+    err, lengthscale, ridge = best
+    alpha = np.linalg.solve(_rbf(x, x, lengthscale) + ridge * np.eye(len(x)), centred)
+    rng = np.random.default_rng(seed)
+    samples = []
+    for _ in range(draws):
+        drawn = x.copy()
+        drawn[:, independent] = x[rng.permutation(len(x))][:, independent]
+        samples.append(_rbf(drawn, x, lengthscale) @ alpha)
+    floor = float(np.stack(samples).var(axis=0).mean())
+    mse_cv = err / centred.size
+    return {"floor_rmse": float(np.sqrt(floor)), "state_rmse_cv": float(np.sqrt(mse_cv)),
+            "state_explained": float(1 - mse_cv / (centred**2).mean())}
