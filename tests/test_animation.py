@@ -313,8 +313,10 @@ def test_tiny_preset_animation_end_to_end(tiny):
     blocks = json.loads((folder / "report" / "report.json").read_text())["blocks"]
     assert {"curves.png", "trajectories.png", "strip.png", "styles.png", "style_grid.png"} <= \
         {b["file"] for b in blocks if b["kind"] == "image"}
-    # the synthetic recording's ground truth: the pose and the eyes move the latents, which no label predicts
-    assert 0 < m["rmse_floor_pose_eyes"] < 1.5 and 0 < m["latent_state_explained"] <= 1
+    # the synthetic recording's ground truth reaches the floor figures (their numbers: the test of independent_floor;
+    # 95 frames are too few for the state to explain much of the latents)
+    assert 0 <= m["rmse_floor_pose_eyes"] < 1.5 and np.isfinite(m["latent_state_explained"])
+    assert m["latent_state_explained"] <= 1
 
 
 def test_split_means_are_those_of_runs_with_the_next_seeds(tiny_copy, tmp_path):
@@ -352,17 +354,26 @@ def test_noise_floor_and_spectrum_find_white_noise_beside_smooth_motion():
 
 
 def test_independent_floor_is_the_variance_that_the_independent_state_adds():
-    """z = (w0 + 0.5 p0, tanh w1, w2 (1 + 0.3 p1), small noise) with w and p independent standard normals: a predictor
-    that knows w but not p keeps E Var_p z = (0.25 + 0.09) / 4 per element; kernel ridge recovers it (a little below,
-    as a fit shrinks), and a p that moves nothing leaves no floor."""
+    """z = (w0 + 0.5 p0, tanh w1, w2 (1 + 0.3 p1), noise) with w and p independent standard normals: a predictor that
+    knows w but not p keeps E Var_p z = (0.25 + 0.09) / 4 per element; the cross-fitted kernel ridge recovers it (a
+    little below, as a fit shrinks). Where p moves nothing, the floor stays near zero even with noise of 0.6 beside
+    it (the null run, with p shuffled first, measures what the fit's noise puts along p, and is taken off), and
+    one fold gives no figure."""
     rng = np.random.default_rng(1)
     n = 600
     w, p = rng.standard_normal((n, 3)), rng.standard_normal((n, 2))
     z = np.stack([w[:, 0] + 0.5 * p[:, 0], np.tanh(w[:, 1]), w[:, 2] * (1 + 0.3 * p[:, 1]), 0.1 * rng.standard_normal(n)], 1)
     independent = np.array([False, False, False, True, True])
-    out = independent_floor(z, np.hstack([w, p]), independent, np.arange(n) % 6)
-    assert out["floor_rmse"] == pytest.approx(np.sqrt((0.25 + 0.09) / 4), rel=0.08)
+    folds = np.arange(n) // 20 % 5
+    out = independent_floor(z, np.hstack([w, p]), independent, folds)
+    assert out["floor_rmse"] == pytest.approx(np.sqrt((0.25 + 0.09) / 4), rel=0.05)
     assert out["state_explained"] > 0.97
     still = z.copy()
     still[:, 0], still[:, 2] = w[:, 0], w[:, 2]  # p moves nothing now
-    assert independent_floor(still, np.hstack([w, p]), independent, np.arange(n) % 6)["floor_rmse"] < 0.05
+    still[:, 1:] += 0.6 * rng.standard_normal((n, 3))
+    quiet = independent_floor(still, np.hstack([w, p]), independent, folds)
+    assert quiet["floor_rmse"] < 0.05 < quiet["null_rmse"] + 0.01 and 0.3 < quiet["state_explained"] < 0.8
+    # the floor over some rows only: those where p0 is large carry more of it
+    assert independent_floor(z, np.hstack([w, p]), independent, folds, scored=np.abs(w[:, 2]) > 1)["floor_rmse"] > \
+        out["floor_rmse"]
+    assert np.isnan(independent_floor(z, np.hstack([w, p]), independent, np.zeros(n))["floor_rmse"])

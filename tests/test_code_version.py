@@ -95,7 +95,8 @@ def test_editing_an_imported_module_changes_exactly_its_importers(project_copy):
         f.write("\n# edited\n")
     after = _versions(stages)
     changed = {n for n in stages if before[n] != after[n]}
-    assert changed == {"capture", "calibrate", "landmarks", "track", "texture"}  # those that score against the ground truth
+    # those that score against the ground truth
+    assert changed == {"capture", "calibrate", "landmarks", "track", "texture", "animation"}
 
 
 def test_editing_a_module_two_imports_deep_changes_the_stage(project_copy):

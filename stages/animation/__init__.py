@@ -10,7 +10,13 @@ mouth (scores.py), writes the network (artifact.py, read by AnimationArtifact) a
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 from pipeline.context import StageContext
+
+if TYPE_CHECKING:
+    from stages.animation.data import Corpus, LatentNormalisation
+    from stages.vae.artifact import Latents
 
 
 def run(ctx: StageContext) -> None:
@@ -138,7 +144,7 @@ def run(ctx: StageContext) -> None:
     metrics.update({"duration_err_frames": float(np.abs(free_d - true_d).mean()) if len(true_d) else float("nan"),
                     "length_ratio_test": float(free_d.sum() / true_d.sum()) if len(true_d) else float("nan"),
                     "decode_steps_per_s": steps_run / elapsed if elapsed > 0 else float("nan")})
-    metrics.update(_floor_figures(ctx, lat, norm))
+    metrics.update(_floor_figures(ctx, lat, norm, corpus))
     ctx.metrics.update(metrics)
     torch.save(net.state_dict(), ctx.out_dir / "model.pt")
     write_index(ctx.out_dir, net.config, norm, labels, p.rest_label, labelled.fps,
@@ -170,10 +176,11 @@ def _split_means(corpus, others: list, p, ctx: StageContext, first: dict, face, 
     return {"splits": p.splits, **{f"{name}_splits": float(np.mean(values)) for name, values in per_split.items()}}
 
 
-def _floor_figures(ctx: StageContext, latents, norm) -> dict[str, float]:
-    """With ground truth: `rmse_floor_pose_eyes`, the least latent RMSE any predictor from the labels can reach, as
-    the synthetic actor's head pose and eyes move independently of them (scores.independent_floor), and
-    `latent_state_explained`, how much of the latents the whole true state (controls, eyes, pose) explains."""
+def _floor_figures(ctx: StageContext, latents: Latents, norm: LatentNormalisation, corpus: Corpus) -> dict[str, float]:
+    """With ground truth: `rmse_floor_pose_eyes`, an estimate of the least latent RMSE a predictor from the labels can
+    reach on the corpus's frames, as the synthetic actor's head pose and eyes move independently of them
+    (scores.independent_floor; folds of 25-frame blocks), and `latent_state_explained`, how much of the latents the
+    whole true state (controls, pose, eyes) explains there."""
     import numpy as np
 
     from stages.ground_truth import ground_truth
@@ -183,15 +190,28 @@ def _floor_figures(ctx: StageContext, latents, norm) -> dict[str, float]:
     truth = ground_truth(ctx.inputs["capture"].path)
     if truth is None:
         return {}
-    state, independent = [], None
-    for take, frames in ((t, latents.frame[latents.take == t]) for t in dict.fromkeys(latents.take.tolist())):
-        gt = truth.take(take)
-        parts = [gt["weights"][frames], gt["pose"][frames]] + ([gt["eyes"][frames]] if "eyes" in gt else [])
-        state.append(np.hstack(parts))
-        independent = np.arange(state[-1].shape[1]) >= gt["weights"].shape[1]
-    order = np.concatenate([np.flatnonzero(latents.take == t) for t in dict.fromkeys(latents.take.tolist())])
-    floor = independent_floor(norm.apply(latents.mu[order]), np.concatenate(state), independent, latents.take[order])
-    ctx.log.info("latents: the true state explains %.2f of their variance (cross-validated); the head pose and eyes, "
-                 "which the labels do not drive, leave any label-driven predictor an RMSE of at least %.3f",
-                 floor["state_explained"], floor["floor_rmse"])
+    takes = list(dict.fromkeys(latents.take.tolist()))
+    missing = [t for t in takes if not (truth.folder / f"{t}.npz").exists()]
+    if missing:
+        ctx.log.warning("no ground truth for takes %s: no floor figures", ", ".join(missing))
+        return {}
+    rows = np.concatenate([np.flatnonzero(latents.take == t) for t in takes])
+    state, blocks = [], []
+    for take in takes:
+        gt, frames = truth.take(take), latents.frame[latents.take == take]
+        state.append(np.hstack([gt["weights"][frames], gt["pose"][frames]] + ([gt["eyes"][frames]] if "eyes" in gt else [])))
+        blocks.append(f"{take}/" + np.char.mod("%d", frames // 25))
+    if len({s.shape[1] for s in state}) > 1:
+        ctx.log.warning("the takes' ground truth differ in their fields: no floor figures")
+        return {}
+    controls = truth.take(takes[0])["weights"].shape[1]
+    independent = np.arange(state[0].shape[1]) >= controls
+    block_ids = np.unique(np.concatenate(blocks), return_inverse=True)[1]
+    in_corpus = {(corpus.takes[i], int(f)) for i in range(len(corpus.ids)) for f in corpus.scripts[i].frames}
+    scored = np.array([(t, int(f)) in in_corpus for t, f in zip(latents.take[rows], latents.frame[rows])])
+    floor = independent_floor(norm.apply(latents.mu[rows]), np.concatenate(state), independent, block_ids % 5, scored)
+    ctx.log.info("latents: the true state explains %.2f of their variance on the corpus's frames (cross-validated); "
+                 "the head's pose%s, which the labels do not drive, leave a predictor from the labels an RMSE of about "
+                 "%.3f at least (the fit's own noise along them, %.3f, taken off)", floor["state_explained"],
+                 " and eyes" if independent.sum() > 6 else "", floor["floor_rmse"], floor["null_rmse"])
     return {"rmse_floor_pose_eyes": floor["floor_rmse"], "latent_state_explained": floor["state_explained"]}

@@ -196,9 +196,10 @@ def write_report(ctx: StageContext, p, corpus, zn: list[np.ndarray], test: np.nd
              f"{m['length_ratio_test']:.2f} x the annotated."]
     if "rmse_floor_pose_eyes" in m:
         lines.append(f"Ground truth: the head's pose and the eyes, which the actor moves whatever the labels say, leave any "
-                     f"predictor from the labels a latent RMSE of at least **{m['rmse_floor_pose_eyes']:.3f}**; the true "
-                     f"state of the face (controls, eyes, pose) explains {100 * m['latent_state_explained']:.0f} % of the "
-                     "latents' variance, the rest is noise from upstream (docs/stages/animation.md).")
+                     f"predictor from the labels a latent RMSE of about **{m['rmse_floor_pose_eyes']:.3f}** at least (an "
+                     f"estimate, from a fit); the true state of the face (controls, pose, eyes) explains "
+                     f"{100 * m['latent_state_explained']:.0f} % of the latents' variance, the rest is noise from upstream "
+                     "or what the fit misses (docs/stages/animation.md).")
     ctx.report.text("\n\n".join(lines), "Summary")
     rows = []
     test_idx = np.flatnonzero(test)

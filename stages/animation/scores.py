@@ -74,43 +74,74 @@ def _rbf(a: np.ndarray, b: np.ndarray, lengthscale: float) -> np.ndarray:
     return np.exp(-np.maximum(sq, 0) / (2 * lengthscale**2 * a.shape[1]))
 
 
-def independent_floor(z: np.ndarray, state: np.ndarray, independent: np.ndarray, groups: np.ndarray,
-                      draws: int = 20, seed: int = 0) -> dict[str, float]:
-    """What no predictor from the labels can explain of the latents z (N, L), when some of the face's state (N, S)
-    varies independently of them (independent: (S,) bool; in the synthetic studio the head's pose and the eyes).
+def independent_floor(z: np.ndarray, state: np.ndarray, independent: np.ndarray, folds: np.ndarray,
+                      scored: np.ndarray | None = None, draws: int = 20, seed: int = 0) -> dict[str, float]:
+    """An estimate of what no predictor from the labels can explain of the latents z (N, L), when some of the face's
+    state (N, S) varies independently of them (independent: (S,) bool; in the synthetic studio the head's pose and
+    the eyes).
 
-    A kernel ridge regression z ~ g(state) (RBF, its lengthscale and ridge chosen by leave-one-group-out, groups
-    (N,) e.g. the takes) models the latents; the variance of g over the independent columns, drawn from their own
-    marginal while the rest stays (the rows' independent columns permuted), is E_rest Var_indep g: a predictor
-    that knows only what the labels drive keeps at least this mean square error, since for each value of the rest
-    the best it can do is g's mean over the independent state. Returns `floor_rmse` (its root), `state_rmse_cv`
-    (g's cross-validated error: what the state explains, the rest is noise or what g misses) and `state_explained`
-    (1 - that error's square / z's variance)."""
-    z = np.asarray(z, np.float64)
-    centred = z - z.mean(axis=0)
+    A kernel ridge regression z ~ g(state) (RBF; lengthscale and ridge chosen by cross-validation over `folds`, (N,)
+    fold ids, e.g. blocks of frames) models the latents. Cross-fitted: for each fold, g fitted on the others is
+    evaluated at the fold's rows with their independent columns drawn at random from all rows. The variance over the
+    draws, averaged over the `scored` rows (default all), estimates E_rest Var_indep g: a predictor that knows only
+    what the labels drive keeps at least this mean square error in expectation, since for each value of the rest
+    the best it can do is g's mean over the independent state. A fit also follows its data's noise, some of it
+    along the independent columns: the same procedure with those columns shuffled first (so that they explain
+    nothing) measures that part, `null_rmse`, and `floor_rmse` is the root of the difference of the squares.
+    Also returns `state_rmse_cv` (g's cross-validated error over the scored rows: what the state explains; the rest
+    is noise or what g misses) and `state_explained` (1 - that error's square / z's variance there). NaN with
+    fewer than two folds."""
+    nan = {"floor_rmse": float("nan"), "null_rmse": float("nan"), "state_rmse_cv": float("nan"),
+           "state_explained": float("nan")}
+    if len(np.unique(folds)) < 2:
+        return nan
+    scored = np.ones(len(z), bool) if scored is None else scored
+    centred = np.asarray(z, np.float64) - np.asarray(z, np.float64).mean(axis=0)
     spread = state.std(axis=0)
     x = (state - state.mean(axis=0)) / np.where(spread > 0, spread, 1.0)
-    best = (np.inf, 1.0, 1.0)
-    for lengthscale in (0.5, 1.0, 2.0, 4.0):
-        for ridge in (0.01, 0.1, 1.0):
-            err = 0.0
-            for g in np.unique(groups):
-                test = groups == g
-                k = _rbf(x[~test], x[~test], lengthscale)
-                mean = centred[~test].mean(axis=0)
-                alpha = np.linalg.solve(k + ridge * np.eye(len(k)), centred[~test] - mean)
-                err += float(((_rbf(x[test], x[~test], lengthscale) @ alpha + mean - centred[test]) ** 2).sum())
-            if err < best[0]:
-                best = (err, lengthscale, ridge)
-    err, lengthscale, ridge = best
-    alpha = np.linalg.solve(_rbf(x, x, lengthscale) + ridge * np.eye(len(x)), centred)
     rng = np.random.default_rng(seed)
-    samples = []
-    for _ in range(draws):
-        drawn = x.copy()
-        drawn[:, independent] = x[rng.permutation(len(x))][:, independent]
-        samples.append(_rbf(drawn, x, lengthscale) @ alpha)
-    floor = float(np.stack(samples).var(axis=0).mean())
-    mse_cv = err / centred.size
-    return {"floor_rmse": float(np.sqrt(floor)), "state_rmse_cv": float(np.sqrt(mse_cv)),
-            "state_explained": float(1 - mse_cv / (centred**2).mean())}
+    variance, mse_cv = _cross_fitted_variance(centred, x, independent, folds, scored, draws, rng)
+    shuffled = x.copy()
+    shuffled[:, independent] = x[np.ix_(rng.permutation(len(x)), independent)]
+    null, _ = _cross_fitted_variance(centred, shuffled, independent, folds, scored, draws, rng)
+    return {"floor_rmse": float(np.sqrt(max(variance - null, 0.0))), "null_rmse": float(np.sqrt(null)),
+            "state_rmse_cv": float(np.sqrt(mse_cv)), "state_explained": float(1 - mse_cv / (centred[scored] ** 2).mean())}
+
+
+def _cross_fitted_variance(centred: np.ndarray, x: np.ndarray, independent: np.ndarray, folds: np.ndarray,
+                           scored: np.ndarray, draws: int, rng: np.random.Generator) -> tuple[float, float]:
+    """independent_floor's two figures for standardised features x: the mean over the scored rows of the cross-fitted
+    g's variance over draws of the independent columns, and g's cross-validated mean square error there."""
+    groups = np.unique(folds)
+    ridges = (0.01, 0.1, 1.0)
+    fits = {}  # (lengthscale, fold) -> eigenvalues, eigenvectors, training mean: one decomposition serves each ridge
+    errors = {}
+    for lengthscale in (0.5, 1.0, 2.0, 4.0):
+        err = np.zeros(len(ridges))
+        for g in groups:
+            test, train = folds == g, folds != g
+            values, vectors = np.linalg.eigh(_rbf(x[train], x[train], lengthscale))
+            mean = centred[train].mean(axis=0)
+            fits[lengthscale, g] = (values, vectors, mean)
+            projected = vectors.T @ (centred[train] - mean)
+            cross = _rbf(x[test], x[train], lengthscale) @ vectors
+            rows = scored[test]
+            for k, ridge in enumerate(ridges):
+                predicted = cross @ (projected / (values + ridge)[:, None]) + mean
+                err[k] += float(((predicted - centred[test])[rows] ** 2).sum())
+        for k, ridge in enumerate(ridges):
+            errors[lengthscale, ridge] = err[k]
+    lengthscale, ridge = min(errors, key=errors.get)
+    variance = np.zeros(len(x))
+    for g in groups:
+        test, train = folds == g, folds != g
+        values, vectors, mean = fits[lengthscale, g]
+        alpha = vectors @ ((vectors.T @ (centred[train] - mean)) / (values + ridge)[:, None])
+        rows = np.flatnonzero(test)
+        samples = []
+        for _ in range(draws):
+            drawn = x[rows].copy()
+            drawn[:, independent] = x[np.ix_(rng.integers(0, len(x), len(rows)), independent)]
+            samples.append(_rbf(drawn, x[train], lengthscale) @ alpha)
+        variance[rows] = np.stack(samples).var(axis=0, ddof=1).mean(axis=1)
+    return float(variance[scored].mean()), errors[lengthscale, ridge] / (scored.sum() * centred.shape[1])
