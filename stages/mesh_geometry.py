@@ -18,10 +18,12 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray | None = None) -> np.ndarray:
-    """Unit vertex normals (N, 3): the area-weighted sum of the adjacent faces' normals; with `weld`, summed over
-    every copy of a split vertex, so a UV seam leaves no crease in the shading."""
-    fn = face_normals(vertices, faces)
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, weld: np.ndarray | None = None,
+                   face_normal: np.ndarray | None = None) -> np.ndarray:
+    """Unit vertex normals (N, 3): the area-weighted sum of the adjacent faces' normals (face_normal: those of
+    face_normals, where the caller has them already); with `weld`, summed over every copy of a split vertex, so a
+    UV seam leaves no crease in the shading."""
+    fn = face_normals(vertices, faces) if face_normal is None else face_normal
     at = (faces if weld is None else weld[faces]).T.ravel()  # corner 0 of every face, then 1, then 2
     # bincount sums each vertex's faces in that order, as three np.add.at calls would (the same bits), 3 times faster
     normals = np.stack([np.bincount(at, np.tile(fn[:, i], 3), minlength=len(vertices)) for i in range(3)], axis=1)

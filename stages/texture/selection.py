@@ -74,13 +74,13 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
     """The terms of one frame: world (N, 3) the posed mesh, images (H, W, 3) float32 per camera (None: missing),
     gains (C, 3)."""
     C, F, N = len(cameras), len(faces), len(world)
-    normals = face_normals(world, faces)
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
+    scaled = face_normals(world, faces)  # length twice the area: the vertex normals' weights
+    normals = scaled / np.maximum(np.linalg.norm(scaled, axis=1, keepdims=True), 1e-20)
     corners = [np.take(world, faces[:, k], axis=0) for k in range(3)]  # np.take: a fraction of fancy indexing's cost
     centroids = (corners[0] + corners[1] + corners[2]) / 3
     # the triangles' centroids and the vertices tested against one depth buffer per camera: the vertices' views
     # are the seam levelling's (VertexViews)
-    points, point_normals = np.concatenate([centroids, world]), np.concatenate([normals, vertex_normals(world, faces)])
+    points, point_normals = np.concatenate([centroids, world]), np.concatenate([normals, vertex_normals(world, faces, face_normal=scaled)])
     quality = np.zeros((F, C))
     area = np.zeros((F, C))
     colour = np.zeros((len(edge_vertices), C, 3), np.float32)
