@@ -196,22 +196,22 @@ def _floor_figures(ctx: StageContext, latents: Latents, norm: LatentNormalisatio
         ctx.log.warning("no ground truth for takes %s: no floor figures", ", ".join(missing))
         return {}
     rows = np.concatenate([np.flatnonzero(latents.take == t) for t in takes])
-    state, blocks = [], []
+    state, fields = [], set()
     for take in takes:
         gt, frames = truth.take(take), latents.frame[latents.take == take]
         state.append(np.hstack([gt["weights"][frames], gt["pose"][frames]] + ([gt["eyes"][frames]] if "eyes" in gt else [])))
-        blocks.append(f"{take}/" + np.char.mod("%d", frames // 25))
-    if len({s.shape[1] for s in state}) > 1:
+        fields.add((gt["weights"].shape[1], "eyes" in gt))
+    if len(fields) > 1:
         ctx.log.warning("the takes' ground truth differ in their fields: no floor figures")
         return {}
-    controls = truth.take(takes[0])["weights"].shape[1]
+    (controls, eyes), = fields
     independent = np.arange(state[0].shape[1]) >= controls
-    block_ids = np.unique(np.concatenate(blocks), return_inverse=True)[1]
     in_corpus = {(corpus.takes[i], int(f)) for i in range(len(corpus.ids)) for f in corpus.scripts[i].frames}
     scored = np.array([(t, int(f)) in in_corpus for t, f in zip(latents.take[rows], latents.frame[rows])])
-    floor = independent_floor(norm.apply(latents.mu[rows]), np.concatenate(state), independent, block_ids % 5, scored)
+    folds = latents.frame[rows] // 25 % 5  # 25-frame blocks of each take, in turn (as the vae's block split)
+    floor = independent_floor(norm.apply(latents.mu[rows]), np.concatenate(state), independent, folds, scored)
     ctx.log.info("latents: the true state explains %.2f of their variance on the corpus's frames (cross-validated); "
                  "the head's pose%s, which the labels do not drive, leave a predictor from the labels an RMSE of about "
                  "%.3f at least (the fit's own noise along them, %.3f, taken off)", floor["state_explained"],
-                 " and eyes" if independent.sum() > 6 else "", floor["floor_rmse"], floor["null_rmse"])
+                 " and eyes" if eyes else "", floor["floor_rmse"], floor["null_rmse"])
     return {"rmse_floor_pose_eyes": floor["floor_rmse"], "latent_state_explained": floor["state_explained"]}

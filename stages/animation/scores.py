@@ -114,15 +114,14 @@ def _cross_fitted_variance(centred: np.ndarray, x: np.ndarray, independent: np.n
     g's variance over draws of the independent columns, and g's cross-validated mean square error there."""
     groups = np.unique(folds)
     ridges = (0.01, 0.1, 1.0)
-    fits = {}  # (lengthscale, fold) -> eigenvalues, eigenvectors, training mean: one decomposition serves each ridge
     errors = {}
     for lengthscale in (0.5, 1.0, 2.0, 4.0):
         err = np.zeros(len(ridges))
         for g in groups:
             test, train = folds == g, folds != g
+            # one eigendecomposition of the kernel serves every ridge
             values, vectors = np.linalg.eigh(_rbf(x[train], x[train], lengthscale))
             mean = centred[train].mean(axis=0)
-            fits[lengthscale, g] = (values, vectors, mean)
             projected = vectors.T @ (centred[train] - mean)
             cross = _rbf(x[test], x[train], lengthscale) @ vectors
             rows = scored[test]
@@ -135,7 +134,9 @@ def _cross_fitted_variance(centred: np.ndarray, x: np.ndarray, independent: np.n
     variance = np.zeros(len(x))
     for g in groups:
         test, train = folds == g, folds != g
-        values, vectors, mean = fits[lengthscale, g]
+        # decomposed again rather than kept from the search: (fold, lengthscale) pairs of N^2 each would be held
+        values, vectors = np.linalg.eigh(_rbf(x[train], x[train], lengthscale))
+        mean = centred[train].mean(axis=0)
         alpha = vectors @ ((vectors.T @ (centred[train] - mean)) / (values + ridge)[:, None])
         rows = np.flatnonzero(test)
         samples = []
