@@ -80,7 +80,8 @@ def frame_terms(cameras: list[Camera], images: list[np.ndarray | None], gains: n
     centroids = (corners[0] + corners[1] + corners[2]) / 3
     # the triangles' centroids and the vertices tested against one depth buffer per camera: the vertices' views
     # are the seam levelling's (VertexViews)
-    points, point_normals = np.concatenate([centroids, world]), np.concatenate([normals, vertex_normals(world, faces, face_normal=scaled)])
+    points = np.concatenate([centroids, world])
+    point_normals = np.concatenate([normals, vertex_normals(world, faces, face_normal=scaled)])
     quality = np.zeros((F, C))
     area = np.zeros((F, C))
     colour = np.zeros((len(edge_vertices), C, 3), np.float32)
