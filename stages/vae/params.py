@@ -21,7 +21,9 @@ class VAEParams(BaseModel):
     epochs: int = Field(36, ge=1, description="epochs at most (the demo: about 10 s each on 2 cores)")
     batch_size: int = Field(16, ge=1)
     learning_rate: float = Field(1e-3, gt=0)
-    patience: int = Field(8, ge=1, description="early stopping: epochs without a better held-out loss")
+    patience: int = Field(16, ge=1, description=(
+        "early stopping: epochs without a better held-out loss; the held-out geometry loss jumps up to 6 times between "
+        "epochs, and at 8 one run stopped at epoch 20 at 40.4 dB where 36 epochs give 42.4 (docs/stages/vae.md)"))
     seed: int = Field(0)
     threads: int = Field(2, ge=1, description="torch threads")
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: CUDA where there is one")
