@@ -25,6 +25,11 @@ params:
     min_faces: 12  # 3 annotated frames x 6 cameras (4 % of the tiny takes); the demo has some 20 frames x 12 cameras
     trainer:  # a third of the default trees for 12 training faces: 5 s of training, not 44 (and nme_io 0.020, not 0.031)
       num_trees_per_cascade_level: 100
+      # and dlib's pixel pool and splits, a cascade of 12: on 12 faces the demo's larger trainer does no better
+      # (held-out nme_io 0.0192 against 0.0184 at upscale 4; docs/stages/landmarks.md)
+      cascade_depth: 12
+      feature_pool_size: 400
+      num_test_splits: 20
   roi:
     size: 32
   vae:  # a small network for a short run: the test checks the plumbing, the demo the quality

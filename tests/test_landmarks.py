@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import facestudio, shared_dataset
+from conftest import REPO, facestudio, shared_dataset
 
 
 def _iou(a, b) -> float:
@@ -208,7 +208,10 @@ def test_the_actor_predictor_trained_on_upscaled_faces_places_points_between_pix
     points = np.stack([a.points for a in annotations])
     heldout = heldout_split([f"{a.image.parent.parent.name}/{a.image.parent.name}/{int(a.image.stem)}"
                              for a in annotations], 0.34, 0)
-    options = PredictorParams().trainer.model_dump() | {"num_trees_per_cascade_level": 100}
+    from pipeline.spec import load_dataset
+
+    tiny_params = load_dataset(REPO / "datasets" / "tiny.yaml").params["landmark_predictor"]
+    options = PredictorParams.model_validate(tiny_params).trainer.model_dump()  # what the tiny run trains with
     result = {up: train_actor_predictor(images, points, heldout, options, BoxConvention(), 0, 2, up, (1.0,))
               for up in (1, 4)}
     print({up: (r.train_nme, r.heldout_nme) for up, r in result.items()})
