@@ -35,9 +35,12 @@ SMOKE_ENV = {
     "FACESTUDIO_BENCH_VAE_EPOCHS": "2",                    # vae: 2 epochs per sharpness run, 1 timed step per size
     "FACESTUDIO_BENCH_VAE_STEPS": "1",
     "FACESTUDIO_BENCH_VAE_PAPER_BATCH": "1",
+    "FACESTUDIO_BENCH_SCRIPT_SCALES": "1,2",               # animation.script_size: tiny's script once and twice, one
+    "FACESTUDIO_BENCH_SPLITS": "1",                        # split each (default 1,2,4 with 3 splits)
 }
 # The benchmarks whose result names end in (or carry) the preset.
-PRESET_NAMED = {"capture", "capture.storage", "annotations", "calibrate", "landmarks", "track", "animation"}
+PRESET_NAMED = {"capture", "capture.storage", "annotations", "calibrate", "landmarks", "track", "animation",
+                "animation.script_size"}
 
 
 def registered_benchmarks() -> list[str]:
@@ -164,3 +167,12 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     # animation: both networks trained, decoding at batch 1.
     assert {"animation.train_seconds.tiny", "animation.train_seconds_current_only.tiny",
             "animation.decode_steps_per_s.tiny"} <= set(value)
+    # animation.script_size: tiny's script (3 words, one expression) once and twice over, one split each.
+    assert {n for n in names if n.startswith("animation.script_size.")} == {
+        f"animation.script_size.tiny.x{k}.rmse_test" for k in (1, 2)}
+    for k in (1, 2):
+        size = details[f"animation.script_size.tiny.x{k}.rmse_test"]
+        assert size["sequences"] == 4 * k and len(size["splits"]) == 1, size
+        assert value[f"animation.script_size.tiny.x{k}.rmse_test"] == pytest.approx(size["splits"][0], abs=1e-4), size
+    assert (details["animation.script_size.tiny.x2.rmse_test"]["sequence_frames"]
+            > 1.5 * details["animation.script_size.tiny.x1.rmse_test"]["sequence_frames"])
