@@ -17,8 +17,15 @@ import re
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pipeline.benchmarks import Result, benchmark
+
+if TYPE_CHECKING:
+    from stages.capture.performance import ScriptSpec
+    from stages.labels import LabelTable
+
+    from .data import Corpus
 
 REPO = Path(__file__).resolve().parents[2]
 STEPS = 2000  # decoding steps timed
@@ -66,7 +73,8 @@ def animation_benchmarks() -> list[Result]:
     ]
 
 
-def _clean_corpus(script, table, seed: int, latent: int, context: int, rest: int):
+def _clean_corpus(script: ScriptSpec, table: LabelTable, seed: int, latent: int, context: int,
+                  rest: int) -> Corpus:
     """The script's takes (build_script, seeded) as annotated sequences with latents that are a fixed dense linear
     map of the actor's moved controls: what a perfect tracker, texture and vae would give if the face held only
     what the labels drive. Sequences as the annotations stage builds them from the takes' segments."""
