@@ -35,13 +35,13 @@ def run(ctx: StageContext) -> None:
     from stages.vae.artifact import VAEArtifact
 
     from .artifact import write_index
-    from .data import assemble, split_sequences
+    from .data import assemble
     from .decode import decode_labels
     from .model import losses
     from .params import AnimationParams
     from .report import write_report
     from .scores import mouth_error_mm, noise_floor, rmse, test_figures
-    from .training import train_splits
+    from .training import seeded_splits, train_splits
 
     p = AnimationParams.model_validate(ctx.params)
     labelled = LabelledTakes.load(ctx.inputs["annotations"].path)
@@ -65,9 +65,7 @@ def run(ctx: StageContext) -> None:
         ctx.log.warning("%d sequences have frames without a latent (untextured) and are left out: %s",
                         len(corpus.skipped), ", ".join(corpus.skipped))
     # the stage's own split (its seed) gives the artifact's network; the others, seed + 1, ..., the means
-    seeds = [p.seed + k for k in range(p.splits)]
-    label_sets = [set(s.label.tolist()) for s in corpus.scripts]
-    tests = [split_sequences(corpus.kinds, label_sets, p.test_fraction, seed) for seed in seeds]
+    seeds, tests = seeded_splits(corpus, p)
     test = tests[0]
     if not test.any():
         raise UserError(f"animation: the test split is empty: {len(corpus.ids)} sequences, no kind has two to split")

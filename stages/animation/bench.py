@@ -114,10 +114,9 @@ def script_size_benchmarks() -> list[Result]:
     from stages.capture.params import CaptureParams
     from stages.labels import load_label_table
 
-    from .data import split_sequences
     from .params import AnimationParams
     from .scores import rmse
-    from .training import train_splits
+    from .training import seeded_splits, train_splits
 
     preset = os.environ.get("FACESTUDIO_BENCH_PRESET", "demo")
     scales = [int(k) for k in re.split(r"[,\s]+", os.environ.get("FACESTUDIO_BENCH_SCRIPT_SCALES", "1,2,4")) if k]
@@ -134,9 +133,7 @@ def script_size_benchmarks() -> list[Result]:
         script = base.model_copy(update={"speech_takes": base.speech_takes * k,
                                          "expression_takes": base.expression_takes * k})
         corpus = _clean_corpus(script, table, capture.seed, 128, p.context_frames, table.labels.index(p.rest_label))
-        label_sets = [set(s.label.tolist()) for s in corpus.scripts]
-        seeds = [p.seed + i for i in range(splits)]
-        tests = [split_sequences(corpus.kinds, label_sets, p.test_fraction, s) for s in seeds]
+        seeds, tests = seeded_splits(corpus, p)
         with tempfile.TemporaryDirectory(prefix="fs-bench-script-") as tmp:
             t0 = time.perf_counter()
             runs = train_splits(corpus, tests, seeds, p, len(table.labels), [Path(tmp) / f"split{i}" for i in range(splits)])

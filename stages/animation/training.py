@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from .data import Corpus, LatentNormalisation, steps
+from .data import Corpus, LatentNormalisation, split_sequences, steps
 from .decode import decode_script
 from .model import AnimationConfig, AnimationTask
 from .params import AnimationParams
@@ -60,6 +60,14 @@ class SplitRun:
         model = self.network(context)
         return [decode_script(model, corpus.scripts[i], styles[self.style_of[i]] if own_style and self.style_of[i] >= 0
                               else None).z for i in idx]
+
+
+def seeded_splits(corpus: Corpus, p: AnimationParams) -> tuple[list[int], list[np.ndarray]]:
+    """The seeds (p.seed, p.seed + 1, ...) and test splits of p.splits trainings: the stage's own first, whose network
+    is the artifact's; the others give the means."""
+    seeds = [p.seed + k for k in range(p.splits)]
+    label_sets = [set(s.label.tolist()) for s in corpus.scripts]
+    return seeds, [split_sequences(corpus.kinds, label_sets, p.test_fraction, seed) for seed in seeds]
 
 
 def prepare_split(corpus: Corpus, test: np.ndarray, window: int) -> SplitRun:
