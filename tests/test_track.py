@@ -121,8 +121,10 @@ def _smooth_image(rng: np.random.Generator, width: int = 640, height: int = 480)
     return np.clip(cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
 
 
-def test_photometric_jacobian_matches_finite_differences(model):
-    from stages.track.photometric import PhotometricTerm
+@pytest.mark.parametrize("reference", ["views", "neutral"])
+def test_photometric_jacobian_matches_finite_differences(model, reference):
+    from stages.mesh_geometry import vertex_normals
+    from stages.track.photometric import NeutralReference, PhotometricTerm
 
     x0, basis, _, spread = model
     rng = np.random.default_rng(5)
@@ -133,7 +135,12 @@ def test_photometric_jacobian_matches_finite_differences(model):
     term.visible = np.ones((len(cameras), len(samples)))
     pose, b = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.05]), spread * rng.normal(size=15)
     world, J_world = posed_mesh(x0, basis, pose, b, samples, jacobian=True)
-    term.set_reference(world)
+    if reference == "neutral":  # the reference: these images at another shape, so that the residuals are not zero
+        term.faces = rng.integers(0, len(x0), (300, 3))  # any triangles: the shading ratio's normals
+        elsewhere = posed_mesh(x0, basis, pose, b + spread * rng.normal(size=15))
+        term.neutral = NeutralReference({4.0: term._grey(elsewhere[samples], False)[0][..., 0]}, term.visible.copy(),
+                                        vertex_normals(elsewhere, term.faces)[samples])
+    term.set_reference(posed_mesh(x0, basis, pose, b))
     r, J, _ = term.residuals(world, J_world)
     eps = 1e-6
     for k in (0, 2, 4, 6, 12, 20):
@@ -145,6 +152,30 @@ def test_photometric_jacobian_matches_finite_differences(model):
         # the Jacobian uses the Sobel gradient of the blurred image, the residual its bilinear interpolant:
         # on a smooth image they agree to a few per cent (a wrong chain rule or scale would be off by far more)
         assert np.median(np.abs(numeric - J[:, 0, k])) < 0.05 * np.median(np.abs(J[:, 0, k])), k
+
+
+def test_shading_ratio_recovers_the_gains_and_the_light_of_turned_normals():
+    """Against a neutral frame, each camera's samples are its neutral grey levels times its gain times the change
+    of a Lambertian shading as the normals turn: shading_ratio recovers both from the values alone."""
+    from calibration.poses import R_from_axis_angle
+    from stages.track.photometric import shading_ratio
+
+    rng = np.random.default_rng(8)
+    cameras, points = 4, 500
+    normals0 = rng.normal(size=(points, 3))
+    normals0 /= np.linalg.norm(normals0, axis=1, keepdims=True)
+    normals = normals0 @ R_from_axis_angle(np.radians([4.0, -3.0, 2.0])).T  # the head turned by a few degrees
+    light = np.array([0.6, -0.4, 1.1])
+    gain = np.array([0.9, 1.1, 1.0, 1.05])
+    reference = rng.uniform(0.2, 0.8, (cameras, points))
+    shading = 1 + (normals - normals0) @ light
+    values = gain[:, None] * reference * shading[None] + rng.normal(0, 1e-4, (cameras, points))
+    weights = (rng.uniform(size=(cameras, points)) > 0.3).astype(float)  # each camera sees 70 % of the samples
+    values[weights == 0] = 5.0  # what a camera does not see must not count
+    found_gain, found_shading = shading_ratio(values, reference, weights, normals0, normals)
+    np.testing.assert_allclose(found_gain, gain, rtol=1e-3)
+    np.testing.assert_allclose(found_shading, shading, atol=1e-3)
+    assert np.abs(shading - 1).max() > 0.05  # a change the gains alone could not explain
 
 
 def test_visibility_hides_what_lies_behind_and_what_faces_away():
@@ -206,6 +237,50 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
     assert errors["full"] < 0.9 * errors["landmarks"]
 
 
+def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmarks_only(tiny):
+    """E_img in the paper's form (`image_reference: neutral`): each camera against itself at the take's neutral
+    frame, registered first, on tiny's chunk; it must lower the vertex error of a landmarks-only solve."""
+    from calibration.exports import read_cameras_json
+    from stages.capture.session import Session
+    from stages.facemodel.model import FaceModel
+    from stages.ground_truth import ground_truth
+    from stages.landmarks.artifact import LandmarksArtifact
+    from stages.track import _grey_frame
+    from stages.track.params import TrackParams
+    from stages.track.photometric import sample_vertices
+    from stages.track.scoring import score_chunk
+    from stages.track.solve import ImageTerm, register_neutral, track_frames
+
+    capture = tiny.artifact("capture")
+    session = Session.load(capture)
+    cameras = read_cameras_json(tiny.artifact("calibrate") / "cameras.json", session.cameras)
+    model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
+    p = TrackParams(image_reference="neutral")
+    take, frames = "speech01", np.arange(16, 32)
+    lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
+    samples = sample_vertices(model.basis, model.spread, p.image_samples, weld=model.weld)
+    gray = [[_grey_frame(capture, take, c, f) for c in session.cameras] for f in frames]
+    image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
+                      tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
+    n = p.neutral_frame
+    neutral_fit, image.neutral = register_neutral(
+        cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[n], lm.confidence[n], lm.points3d[n],
+        [_grey_frame(capture, take, c, n) for c in session.cameras], image, p.gamma, p.huber_px, p.iterations,
+        p.tolerance)
+    assert neutral_fit.converged and image.neutral.seen.shape == (len(cameras), len(samples))
+    assert (image.neutral.seen > 0).sum(axis=0).min() == 0 < (image.neutral.seen > 0).sum(axis=0).max()
+    args = (cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[frames], lm.confidence[frames],
+            lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap)
+    gt = ground_truth(capture)
+    errors = {}
+    for name, track in (("landmarks", track_frames(*args)), ("neutral", track_frames(*args, image))):
+        scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
+        errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
+    print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
+    # measured 2.24 mm landmarks only, 1.50 against the neutral frame (1.93 for the cameras against each other)
+    assert errors["neutral"] < 0.85 * errors["landmarks"]
+
+
 def test_blend_rmse_scores_the_components_the_cameras_see():
     """component_errors: errors in units of each component's spread over the recording; a component that hardly
     moves is not scored, one that moves mostly what no camera sees (surface share < 0.5) counts in blend_rmse_all
@@ -252,7 +327,7 @@ def test_photometric_planes_over_the_seen_samples_give_the_whole_images_residual
         if not crop:
             term.seen_boxes = []
         term.set_blur(1.5)
-        term.set_reference(world)
+        term.set_reference(posed_mesh(x0, basis, pose, b))
         results.append(term.residuals(world, J_world))
         if crop:
             area = sum((x1 - x0_) * (y1 - y0) for x0_, y0, x1, y1 in filter(None, term.regions))

@@ -35,7 +35,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from .params import TrackParams
     from .photometric import sample_vertices
     from .scoring import score_chunk
-    from .solve import ImageTerm, track_frames
+    from .solve import ImageTerm, register_neutral, track_frames
 
     p = TrackParams.model_validate(ctx.params)
     capture = ctx.inputs["capture"]
@@ -52,6 +52,12 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
         samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld)
         image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                           tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
+        if p.image_reference == "neutral":
+            n = min(p.neutral_frame, len(lm.points) - 1)
+            neutral_gray = [_grey_frame(capture.path, take, cam, n) for cam in session.cameras]
+            _, image.neutral = register_neutral(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[n],
+                                                lm.confidence[n], lm.points3d[n], neutral_gray, image, p.gamma,
+                                                p.huber_px, p.iterations, p.tolerance)
     started = time.perf_counter()
     track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames], lm.confidence[frames],
                          lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap,

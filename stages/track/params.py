@@ -20,6 +20,10 @@ class TrackParams(BaseModel):
     image_weight: float = Field(
         0.3, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a "
         "chi-square); 0.3: docs/stages/track.md, the weight against the demo's and tiny's errors")
+    image_reference: Literal["views", "neutral"] = Field(
+        "views", description="E_img: views: the cameras against each other (multi-view consistency); neutral: each "
+        "camera against itself at the take's neutral frame (the paper's reference from the neutral registration)")
+    neutral_frame: int = Field(0, ge=0, description="E_img against the neutral frame: the take's frame that is neutral")
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
     image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
     image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")

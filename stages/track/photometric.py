@@ -49,6 +49,41 @@ def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction:
     return ids
 
 
+def shading_ratio(values: np.ndarray, reference: np.ndarray, weights: np.ndarray, normals0: np.ndarray,
+                  normals: np.ndarray, rounds: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera gains g (C,) and per sample shading ratios s (P,) with values (C, P) ~ g x reference x s, where
+    s = 1 + (n - n0) . M is the first-order change of a Lambertian shading (the lights fixed in the world, their
+    direction and strength M unknown) as the normals turn from normals0 to normals (P, 3): the head's rotation
+    and its deformation shade every camera's view alike. M and the gains are solved in closed form, alternating;
+    samples with weight 0 do not count. The ratio's exact form (1 + n . L) / (1 + n0 . L) has a degenerate
+    least-squares solution where 1 + n0 . L vanishes; this one has none, and turns no normal it cannot see."""
+    w = np.where(weights > 0, weights, 0.0)
+    x = np.where(w > 0, values, 0.0)
+    used = (w > 0).any(axis=1)
+    turn = normals - normals0  # (P, 3)
+    light = np.zeros(3)
+    for _ in range(rounds):
+        target = reference * (1 + turn @ light)[None]
+        inverse = (w * x * target).sum(1) / np.maximum((w * x**2).sum(1), 1e-12)
+        gain = np.where(used, 1.0 / np.maximum(inverse, 1e-6), 1.0)
+        A = (reference[..., None] * turn[None]).reshape(-1, 3)  # x / g - reference = reference (n - n0) . M
+        y = (x / gain[:, None] - reference).ravel()
+        AtW = A.T * w.ravel()
+        normal = AtW @ A
+        light = np.linalg.solve(normal + 1e-6 * max(np.trace(normal), 1e-12) * np.eye(3), AtW @ y)
+    return gain, 1 + turn @ light
+
+
+@dataclass
+class NeutralReference:
+    """A neutral frame's appearance of the samples in each camera: the paper's reference from the neutral
+    registration, kept per camera so that each camera's specular highlights and colour gain cancel."""
+
+    values: dict[float, np.ndarray]  # blur (px) -> (C, P) grey levels
+    seen: np.ndarray  # (C, P) visibility weights at the neutral frame
+    normals: np.ndarray  # (P, 3) the samples' normals at the neutral frame (world)
+
+
 @dataclass
 class PhotometricTerm:
     """The image term of one frame: its cameras' grey images, the sample vertices, the term's weight."""
@@ -66,12 +101,19 @@ class PhotometricTerm:
     visible: np.ndarray | None = None  # (C, P) weights in [0, 1]
     gain: np.ndarray | None = None  # (C,)
     appearance: np.ndarray | None = None  # (P,)
+    # the neutral frame's grey levels per camera (C, P) at each blur, where its cameras saw the samples: set, each
+    # camera is compared with itself at that frame instead of with the other cameras (`NeutralReference`)
+    neutral: NeutralReference | None = None
+    faces: np.ndarray | None = None  # (F, 3) of the last `set_visibility`: the normals of the shading ratio
+    blur_px: float | None = None
+    shading: np.ndarray | None = None  # (P,) the diffuse shading's change since the neutral frame
 
     def set_blur(self, blur_px: float) -> None:
         """The image planes at this blur, over each camera's region of the samples it sees (a face is a quarter
         of a frame), with a margin for the blur kernel's reach (4 sigma), Sobel's and bilinear's pixel, and moves
         of the geometry in the solve of up to 8 px: inside it the planes are those of the whole image. Before
         `set_visibility`, over the whole images."""
+        self.blur_px = blur_px
         margin = int(np.ceil(4 * blur_px)) + 10
         boxes = self.seen_boxes or [None if g is None else (0, 0, g.shape[1], g.shape[0]) for g in self.gray]
         self.planes, self.regions = [], []
@@ -88,6 +130,7 @@ class PhotometricTerm:
     def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
         """Which camera sees which sample on the posed mesh world (N, 3) with faces on its geometric vertices
         (FaceModel.welded_faces: no crease in the normals at a UV seam); a sample counts where two or more do."""
+        self.faces = faces
         normals = vertex_normals(world, faces)[self.samples]
         points = world[self.samples]
         w = np.zeros((len(self.cameras), len(self.samples)))
@@ -100,7 +143,10 @@ class PhotometricTerm:
             view = camera_view(cam, world, faces, points, normals, min_cos=self.min_cos, vertex_px=px,
                                points_px=samples_px[c])
             w[c] = np.where(view.visible, view.cos, 0.0)  # foreshortened samples blur more: trust them less
-        self.visible = w * ((w > 0).sum(axis=0) >= 2)
+        if self.neutral is None:
+            self.visible = w * ((w > 0).sum(axis=0) >= 2)
+        else:
+            self.visible = w * (self.neutral.seen > 0)
         self.seen_boxes = []
         for c in range(len(self.cameras)):
             seen = samples_px[c][self.visible[c] > 0]
@@ -120,16 +166,39 @@ class PhotometricTerm:
             values[c] = sample_bilinear(self.planes[c], px - self.regions[c][:2], np.float64)
         return values, J_px
 
-    def set_reference(self, world_samples: np.ndarray, rounds: int = 3) -> None:
-        """Gains and appearances that best explain the samples at this geometry (alternating closed forms)."""
-        values, _ = self._grey(world_samples, False)
-        gain, appearance = fit_gains(values[..., :1], self.visible, rounds, self.gain)
-        self.gain, self.appearance = gain[:, 0], appearance[:, 0]
+    def set_reference(self, world: np.ndarray, rounds: int = 3) -> None:
+        """Gains and appearances that best explain the samples on the posed mesh world (N, 3) (alternating closed
+        forms). Against a neutral frame, the appearances are its grey levels in each camera, times the change of
+        diffuse shading its normals have undergone (`shading_ratio`), and the gains and the light are solved."""
+        values, _ = self._grey(world[self.samples], False)
+        if self.neutral is None:
+            gain, appearance = fit_gains(values[..., :1], self.visible, rounds, self.gain)
+            self.gain, self.appearance = gain[:, 0], appearance[:, 0]
+            return
+        normals = vertex_normals(world, self.faces)[self.samples]
+        reference = np.nan_to_num(self.neutral.values[self.blur_px])
+        self.gain, self.shading = shading_ratio(values[..., 0], reference, self.visible, self.neutral.normals,
+                                                normals, rounds)
+
+    def _target(self) -> np.ndarray:
+        """(C, P) or (1, P): what each camera's sample should read, divided by its gain."""
+        if self.neutral is None:
+            return self.appearance[None]
+        return np.nan_to_num(self.neutral.values[self.blur_px]) * self.shading[None]
+
+    def neutral_reference(self, world: np.ndarray, blurs_px: tuple[float, ...]) -> NeutralReference:
+        """This frame, on the posed mesh world (N, 3) after `set_visibility`, as the neutral reference of others:
+        each camera's grey levels of the samples it sees at every blur, and the samples' normals."""
+        values = {}
+        for blur in blurs_px:
+            self.set_blur(blur)
+            values[blur] = self._grey(world[self.samples], False)[0][..., 0]
+        return NeutralReference(values, self.visible, vertex_normals(world, self.faces)[self.samples])
 
     def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
         """(r (C*P, 1), J (C*P, 1, D) or None, w (C*P,)): residuals in units of sigma, and each one's weight."""
         values, J_px = self._grey(world_samples, J_world is not None)
-        r = (values[..., 0] / self.gain[:, None] - self.appearance[None]) / self.sigma
+        r = (values[..., 0] / self.gain[:, None] - self._target()) / self.sigma
         w = self.weight * self.visible
         J = None
         if J_world is not None:

@@ -20,7 +20,7 @@ from calibration.camera import Camera
 from calibration.poses import axis_angle_from_R
 from stages.facemodel.posing import perturbed, posed_mesh
 
-from .photometric import PhotometricTerm
+from .photometric import NeutralReference, PhotometricTerm
 
 
 @dataclass
@@ -157,7 +157,7 @@ def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray,
     for blur in blurs_px:
         term.set_blur(blur)
         for _ in range(rounds):
-            term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b, term.samples))
+            term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b))
             fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma * scale,
                             huber_px, iterations, image_tolerance, photometric=term, landmark_scale=scale)
             total_iterations += fit.iterations
@@ -179,9 +179,29 @@ class ImageTerm:
     rounds: int
     tolerance: float
     min_noise_px: float  # TrackParams.landmark_noise_px
+    neutral: NeutralReference | None = None  # set: each camera against itself at the neutral frame
 
     def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm:
-        return PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber)
+        return PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber,
+                               neutral=self.neutral)
+
+
+def register_neutral(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray,
+                     landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, points3d: np.ndarray,
+                     gray: list[np.ndarray | None], image: ImageTerm, gamma: float, huber_px: float, iterations: int,
+                     tolerance: float) -> tuple[FrameFit, NeutralReference]:
+    """The neutral frame's registration (points (C, 68, 2), confidence (C, 68), points3d (68, 3), its grey
+    images): the landmark fit refined by multi-view consistency, and its grey levels of the samples per camera."""
+    pose = rigid_start(x0[landmarks], points3d)
+    pose = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, pose, np.zeros(len(spread)), gamma,
+                     huber_px, iterations, tolerance, rigid_only=True).pose6
+    fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, pose, np.zeros(len(spread)), gamma,
+                    huber_px, iterations, tolerance)
+    term = PhotometricTerm(cameras, gray, image.samples, image.weight, image.sigma, image.huber)
+    fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points, confidence, fit, term, gamma,
+                             huber_px, iterations, image.tolerance, image.blurs_px, image.rounds, image.min_noise_px)
+    term.set_visibility(posed_mesh(x0, basis, fit.pose6, fit.b), image.faces)
+    return fit, term.neutral_reference(posed_mesh(x0, basis, fit.pose6, fit.b), image.blurs_px)
 
 
 def track_frames(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
