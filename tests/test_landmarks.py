@@ -73,6 +73,46 @@ def test_tiny_preset_landmarks_end_to_end(tiny):
     assert 0.3 < take.confidence.mean() <= 1.0
 
 
+def test_points_averaged_over_moved_boxes_lie_closer_to_the_face(tiny):
+    """The refine passes average the actor predictor's points over boxes moved around the box (`box_samples`):
+    on tiny's frames that were not annotated, against the truth, the mean of 8 is closer than the box alone."""
+    import cv2
+
+    from calibration.exports import read_cameras_json
+    from stages.capture.session import Session
+    from stages.ground_truth import ground_truth
+    from stages.landmark_predictor.model import TrainedPredictor
+    from stages.landmarks.artifact import LandmarksArtifact
+    from stages.landmarks.multiview import box_offsets, boxes_from_projection, predict_averaged, project_all
+
+    capture = tiny.artifact("capture")
+    session = Session.load(capture)
+    cameras = read_cameras_json(tiny.artifact("calibrate") / "cameras.json", session.cameras)
+    trained_dir = tiny.artifact("landmark_predictor")
+    trained = TrainedPredictor.load(trained_dir)
+    actor = trained.predictor(trained_dir)
+    take = "speech01"
+    lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
+    truth = ground_truth(capture).take(take)["landmarks2d"]
+    offsets = box_offsets(8, 0.03)
+    assert np.array_equal(offsets[0], np.zeros(3)) and np.abs(offsets).max() <= 0.03
+    np.testing.assert_array_equal(offsets, box_offsets(8, 0.03))  # the same moves for every chunk
+    errors = {1: [], 8: []}
+    for f in range(1, len(lm.points), 4):
+        boxes = boxes_from_projection(actor, project_all(cameras, lm.points3d[f]), [(c.width, c.height) for c in cameras])
+        for c, camera in enumerate(session.cameras):
+            if f"{take}/{camera}/{f}" in trained.annotated:
+                continue
+            image = cv2.cvtColor(cv2.imread(str(capture / "frames" / take / camera / f"{f:06d}.png")), cv2.COLOR_BGR2RGB)
+            np.testing.assert_array_equal(predict_averaged(actor, image, boxes[c], offsets[:1]),
+                                          actor.predict(image, boxes[c]))
+            for n in errors:
+                errors[n].append(predict_averaged(actor, image, boxes[c], offsets[:n]) - truth[f, c])
+    rms = {n: float(np.sqrt((np.array(e) ** 2).sum(-1).mean())) for n, e in errors.items()}
+    print("tiny landmarks RMS px, the box alone and the mean of 8:", rms)
+    assert rms[8] < 0.95 * rms[1]  # measured 1.91 and 1.74 px (the demo: 0.263 and 0.204)
+
+
 def test_a_corrupted_camera_is_rejected_and_gets_no_confidence(tiny):
     """One camera's points replaced by noise: its views are outliers, the 3-D points stay within twice
     their clean error against the ground truth."""

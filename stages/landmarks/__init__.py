@@ -40,7 +40,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from stages.landmark_predictor.ert import FaceDetector, Predictor
     from stages.landmark_predictor.model import TrainedPredictor
 
-    from .multiview import locate_landmarks
+    from .multiview import box_offsets, locate_landmarks
     from .params import LandmarksParams
     from .scoring import score_against_truth
 
@@ -73,7 +73,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
 
     started = time.perf_counter()
     result = locate_landmarks(image, len(frames), cameras, predictor, pretrained, FaceDetector(p.upsample),
-                              p.threshold_px, p.sigma_px, p.refine_passes)
+                              p.threshold_px, p.sigma_px, p.refine_passes, box_offsets(p.box_samples, p.box_jitter))
     seconds = time.perf_counter() - started
     arrays = {name: getattr(result, name) for name in result.__dataclass_fields__}
     ctx.metrics.update({"seconds": seconds, "camera_frames": len(frames) * len(cameras),

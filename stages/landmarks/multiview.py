@@ -29,6 +29,27 @@ BOX_SOURCES = ("none", "hog", "previous", "projected")
 MIN_POINTS_TO_FOLLOW = 20  # triangulated landmarks a frame needs for its head to give the next frame's boxes
 
 
+def box_offsets(samples: int, jitter: float) -> np.ndarray:
+    """(samples, 3) shifts in x and y and growths of a box, as fractions of its size: the box itself first, then
+    seeded draws within +-jitter, the same for every frame (so chunks stand alone and reruns repeat)."""
+    offsets = np.random.default_rng(0).uniform(-jitter, jitter, (samples, 3))
+    offsets[0] = 0.0
+    return offsets
+
+
+def predict_averaged(predictor: Predictor, image: np.ndarray, box: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(68, 2) the mean of the predictor's points in the box moved and scaled by each of `offsets` (box_offsets).
+    A regression-tree cascade starts from the mean shape placed in its box, and its error depends on where: the
+    errors of nearby boxes are partly independent, and their mean is closer to the face than any one of them."""
+    if len(offsets) == 1:
+        return predictor.predict(image, box)
+    left, top, width, height = box
+    points = [predictor.predict(image, np.array([left + (dx - grow / 2) * width, top + (dy - grow / 2) * height,
+                                                 width * (1 + grow), height * (1 + grow)]))
+              for dx, dy, grow in offsets]
+    return np.mean(points, axis=0)
+
+
 @dataclass
 class FrameLandmarks:
     """A run of T frames in C cameras."""
@@ -121,11 +142,13 @@ def faces_in_image(image: np.ndarray, detector: FaceDetector, predictor: Predict
 
 def locate_landmarks(image: Callable[[int, int], np.ndarray], frames: int, cameras: list[Camera], predictor: Predictor,
                      bootstrap: Predictor, detector: FaceDetector, threshold_px: float = 4.0, sigma_px: float = 2.0,
-                     refine_passes: int = 0) -> FrameLandmarks:
+                     refine_passes: int = 0, offsets: np.ndarray | None = None) -> FrameLandmarks:
     """Landmarks for frames 0..frames-1 of one take; image(t, c) gives the RGB frame t of camera c.
 
     bootstrap is the predictor for the detector's boxes (the pretrained model); it may be `predictor`.
+    offsets (box_offsets): the refine passes' points are the mean over these moves of their box.
     """
+    offsets = np.zeros((1, 3)) if offsets is None else offsets
     C = len(cameras)
     sizes = [(cam.width, cam.height) for cam in cameras]
     out = FrameLandmarks.empty(frames, C)
@@ -155,7 +178,7 @@ def locate_landmarks(image: Callable[[int, int], np.ndarray], frames: int, camer
         for _ in range(refine_passes):
             boxes = boxes_from_projection(predictor, project_all(cameras, tri.points), sizes)
             for c in np.flatnonzero(np.isfinite(boxes).all(axis=1)):
-                pts[c] = predictor.predict(images[c], boxes[c])
+                pts[c] = predict_averaged(predictor, images[c], boxes[c], offsets)
             tri = _triangulate(cameras, pts, threshold_px)
         out.points3d[t], out.reprojection_px[t], out.inliers[t] = tri.points, tri.reprojection_px, tri.inliers
         out.confidence[t] = view_confidence(tri.points, tri.reprojection_px, tri.inliers, cameras, sigma_px)
