@@ -3,7 +3,8 @@
 A fan-out over the frames of each take, like landmarks; each chunk registers its first frame afresh
 (rigid fit to the triangulated landmarks) and warm-starts the rest, so chunks are cached and computed
 in any order. The objective is the paper's Eq. 4 (solve.py): landmarks, prior and, by default, E_img
-as multi-view photometric consistency (photometric.py). run()
+as multi-view photometric consistency (photometric.py; `image_reference: neutral`: each camera against
+itself at the take's neutral frame, which each chunk registers first). run()
 joins the chunks per take (artifact.py, read by TrackArtifact), records the metrics, draws the report.
 With a synthetic recording's ground truth, each chunk also scores pose, mesh and weights (scoring.py).
 """

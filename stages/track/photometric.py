@@ -7,6 +7,10 @@ cameras that see it. a and g are solved in closed form at the current geometry, 
 weights by Levenberg-Marquardt with a and g held (an alternation that lowers the same cost at each
 step). Diffuse shading is the same in every camera, so it cancels: the geometry is right where the
 cameras agree. The images are blurred (coarse to fine) so that the term sees errors of a few pixels.
+
+Against a neutral frame (`NeutralReference`, the paper's form, an option): a_v becomes each camera's own grey level
+of the sample at that frame, times the change of diffuse shading as its normal turned (`shading_ratio`), so that a
+point sliding along the surface shows too.
 """
 
 from __future__ import annotations
