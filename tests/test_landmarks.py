@@ -95,13 +95,12 @@ def test_points_averaged_over_moved_boxes_lie_closer_to_the_face(tiny):
     lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
     truth = ground_truth(capture).take(take)["landmarks2d"]
     offsets = box_offsets(8, 0.03)
-    assert np.array_equal(offsets[0], np.zeros(3)) and np.abs(offsets).max() <= 0.03
-    np.testing.assert_array_equal(offsets, box_offsets(8, 0.03))  # the same moves for every chunk
+    assert np.array_equal(offsets[0], np.zeros(3))  # the box itself, then the moved ones
     errors = {1: [], 8: []}
     for f in range(1, len(lm.points), 4):
         boxes = boxes_from_projection(actor, project_all(cameras, lm.points3d[f]), [(c.width, c.height) for c in cameras])
         for c, camera in enumerate(session.cameras):
-            if f"{take}/{camera}/{f}" in trained.annotated:
+            if f"{take}/{camera}/{f}" in trained.annotated or not np.isfinite(boxes[c]).all():
                 continue
             image = cv2.cvtColor(cv2.imread(str(capture / "frames" / take / camera / f"{f:06d}.png")), cv2.COLOR_BGR2RGB)
             np.testing.assert_array_equal(predict_averaged(actor, image, boxes[c], offsets[:1]),

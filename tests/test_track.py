@@ -246,6 +246,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     from stages.ground_truth import ground_truth
     from stages.landmarks.artifact import LandmarksArtifact
     from stages.track import _grey_frame
+    from stages.track.artifact import TrackArtifact
     from stages.track.params import TrackParams
     from stages.track.photometric import sample_vertices
     from stages.track.scoring import score_chunk
@@ -268,17 +269,29 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
         [_grey_frame(capture, take, c, n) for c in session.cameras], image, p.gamma, p.huber_px, p.iterations,
         p.tolerance)
     assert neutral_fit.converged and image.neutral.seen.shape == (len(cameras), len(samples))
-    assert (image.neutral.seen > 0).sum(axis=0).min() == 0 < (image.neutral.seen > 0).sum(axis=0).max()
+    views_per_sample = (image.neutral.seen > 0).sum(axis=0)
+    assert (views_per_sample != 1).all() and views_per_sample.max() >= 3  # a reference needs two views at the frame
     args = (cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[frames], lm.confidence[frames],
             lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap)
     gt = ground_truth(capture)
     errors = {}
-    for name, track in (("landmarks", track_frames(*args)), ("neutral", track_frames(*args, image))):
+    views = TrackArtifact.load(tiny.artifact("track")).take(take).slice(frames)  # the stage's default, views
+    for name, track in (("landmarks", track_frames(*args)), ("neutral", track_frames(*args, image)), ("views", views)):
         scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
-    # measured 2.24 mm landmarks only, 1.50 against the neutral frame (1.93 for the cameras against each other)
-    assert errors["neutral"] < 0.85 * errors["landmarks"]
+    # measured 2.24 mm landmarks only, 1.93 for the cameras against each other, 1.50 against the neutral frame
+    assert errors["neutral"] < 0.85 * errors["landmarks"] and errors["neutral"] < 0.9 * errors["views"]
+
+
+def test_a_neutral_frame_past_the_take_fails_with_its_name(tiny_copy, tmp_path):
+    from conftest import facestudio, tiny_variant
+
+    path = tiny_variant(tmp_path / "neutral.yaml", lambda doc: doc["params"].update(
+        track={"image_reference": "neutral", "neutral_frame": 5000}))
+    proc = facestudio("run", "--dataset", str(path), "--store", str(tiny_copy.store), "--until", "track", check=False)
+    assert proc.returncode != 0
+    assert "neutral_frame 5000 is past the end of take" in proc.stdout + proc.stderr
 
 
 def test_blend_rmse_scores_the_components_the_cameras_see():

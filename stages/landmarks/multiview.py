@@ -30,8 +30,8 @@ MIN_POINTS_TO_FOLLOW = 20  # triangulated landmarks a frame needs for its head t
 
 
 def box_offsets(samples: int, jitter: float) -> np.ndarray:
-    """(samples, 3) shifts in x and y and growths of a box, as fractions of its size: the box itself first, then
-    seeded draws within +-jitter, the same for every frame (so chunks stand alone and reruns repeat)."""
+    """(samples, 3) shifts in x and y and changes of scale of a box, as fractions of its size: the box itself first,
+    then seeded draws within +-jitter, the same for every frame (so chunks stand alone and reruns repeat)."""
     offsets = np.random.default_rng(0).uniform(-jitter, jitter, (samples, 3))
     offsets[0] = 0.0
     return offsets
@@ -41,8 +41,6 @@ def predict_averaged(predictor: Predictor, image: np.ndarray, box: np.ndarray, o
     """(68, 2) the mean of the predictor's points in the box moved and scaled by each of `offsets` (box_offsets).
     A regression-tree cascade starts from the mean shape placed in its box, and its error depends on where: the
     errors of nearby boxes are partly independent, and their mean is closer to the face than any one of them."""
-    if len(offsets) == 1:
-        return predictor.predict(image, box)
     left, top, width, height = box
     points = [predictor.predict(image, np.array([left + (dx - grow / 2) * width, top + (dy - grow / 2) * height,
                                                  width * (1 + grow), height * (1 + grow)]))

@@ -28,6 +28,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     import numpy as np
 
     from calibration.exports import read_cameras_json
+    from pipeline.errors import UserError
     from stages.capture.session import Session
     from stages.facemodel.model import FaceModel
     from stages.ground_truth import ground_truth
@@ -48,18 +49,25 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     frames = np.array([int(i.id.rsplit("/", 1)[1]) for i in chunk])
     lm = LandmarksArtifact.load(ctx.inputs["landmarks"].path).take(take)
     image = None
+    started = time.perf_counter()
     if p.objective == "full":
         gray = [[_grey_frame(capture.path, take, cam, f) for cam in session.cameras] for f in frames]
         samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld)
         image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                           tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
         if p.image_reference == "neutral":
-            n = min(p.neutral_frame, len(lm.points) - 1)
+            n = p.neutral_frame
+            if n >= len(lm.points):
+                raise UserError(f"track: neutral_frame {n} is past the end of take {take} ({len(lm.points)} frames)")
+            found = int(np.isfinite(lm.points3d[n]).all(axis=1).sum())
+            if found < p.min_landmarks:
+                raise UserError(f"track: take {take}, neutral frame {n}: {found} triangulated landmarks, fewer than "
+                                f"min_landmarks ({p.min_landmarks}); set track.neutral_frame to a frame whose face was "
+                                "found, or image_reference: views")
             neutral_gray = [_grey_frame(capture.path, take, cam, n) for cam in session.cameras]
             _, image.neutral = register_neutral(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[n],
                                                 lm.confidence[n], lm.points3d[n], neutral_gray, image, p.gamma,
                                                 p.huber_px, p.iterations, p.tolerance)
-    started = time.perf_counter()
     track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames], lm.confidence[frames],
                          lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap,
                          image)

@@ -60,7 +60,9 @@ def shading_ratio(values: np.ndarray, reference: np.ndarray, weights: np.ndarray
     direction and strength M unknown) as the normals turn from normals0 to normals (P, 3): the head's rotation
     and its deformation shade every camera's view alike. M and the gains are solved in closed form, alternating;
     samples with weight 0 do not count. The ratio's exact form (1 + n . L) / (1 + n0 . L) has a degenerate
-    least-squares solution where 1 + n0 . L vanishes; this one has none, and turns no normal it cannot see."""
+    least-squares solution, where 1 + n0 . L vanishes, that explains any residual; this one only scales the turns
+    of the normals (a component of M along which no normal turned, such as a rigid turn's axis, is held at 0 by a
+    slight ridge, and changes no ratio)."""
     w = np.where(weights > 0, weights, 0.0)
     x = np.where(w > 0, values, 0.0)
     used = (w > 0).any(axis=1)
@@ -73,9 +75,11 @@ def shading_ratio(values: np.ndarray, reference: np.ndarray, weights: np.ndarray
         A = (reference[..., None] * turn[None]).reshape(-1, 3)  # x / g - reference = reference (n - n0) . M
         y = (x / gain[:, None] - reference).ravel()
         AtW = A.T * w.ravel()
-        normal = AtW @ A
-        light = np.linalg.solve(normal + 1e-6 * max(np.trace(normal), 1e-12) * np.eye(3), AtW @ y)
-    return gain, 1 + turn @ light
+        gram = AtW @ A
+        light = np.linalg.solve(gram + 1e-6 * max(np.trace(gram), 1e-12) * np.eye(3), AtW @ y)
+    shading = 1 + turn @ light
+    inverse = (w * x * reference * shading[None]).sum(1) / np.maximum((w * x**2).sum(1), 1e-12)
+    return np.where(used, 1.0 / np.maximum(inverse, 1e-6), 1.0), shading
 
 
 @dataclass
@@ -133,7 +137,8 @@ class PhotometricTerm:
 
     def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
         """Which camera sees which sample on the posed mesh world (N, 3) with faces on its geometric vertices
-        (FaceModel.welded_faces: no crease in the normals at a UV seam); a sample counts where two or more do."""
+        (FaceModel.welded_faces: no crease in the normals at a UV seam); a sample counts where two or more do, or,
+        against a neutral frame, in each camera that sees it now and saw it there."""
         self.faces = faces
         normals = vertex_normals(world, faces)[self.samples]
         points = world[self.samples]
@@ -180,7 +185,7 @@ class PhotometricTerm:
             self.gain, self.appearance = gain[:, 0], appearance[:, 0]
             return
         normals = vertex_normals(world, self.faces)[self.samples]
-        reference = np.nan_to_num(self.neutral.values[self.blur_px])
+        reference = self.neutral.values[self.blur_px]
         self.gain, self.shading = shading_ratio(values[..., 0], reference, self.visible, self.neutral.normals,
                                                 normals, rounds)
 
@@ -188,7 +193,7 @@ class PhotometricTerm:
         """(C, P) or (1, P): what each camera's sample should read, divided by its gain."""
         if self.neutral is None:
             return self.appearance[None]
-        return np.nan_to_num(self.neutral.values[self.blur_px]) * self.shading[None]
+        return self.neutral.values[self.blur_px] * self.shading[None]
 
     def neutral_reference(self, world: np.ndarray, blurs_px: tuple[float, ...]) -> NeutralReference:
         """This frame, on the posed mesh world (N, 3) after `set_visibility`, as the neutral reference of others:
@@ -196,7 +201,7 @@ class PhotometricTerm:
         values = {}
         for blur in blurs_px:
             self.set_blur(blur)
-            values[blur] = self._grey(world[self.samples], False)[0][..., 0]
+            values[blur] = np.nan_to_num(self._grey(world[self.samples], False)[0][..., 0])  # NaN: not projected
         return NeutralReference(values, self.visible, vertex_normals(world, self.faces)[self.samples])
 
     def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):

@@ -147,7 +147,8 @@ def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray,
                        term: PhotometricTerm, gamma: float, huber_px: float, iterations: int, image_tolerance: float,
                        blurs_px: tuple[float, ...], rounds: int, min_noise_px: float) -> FrameFit:
     """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine)
-    `rounds` alternations of the references (gains, appearances) and a Levenberg-Marquardt solve, which
+    `rounds` alternations of the references (gains and appearances, or against a neutral frame gains and shading
+    ratios) and a Levenberg-Marquardt solve, which
     stops at a relative decrease of image_tolerance (image noise makes the last digits meaningless)."""
     total_iterations = fit.iterations
     # the landmark term as a chi-square: divided by the landmarks' noise variance, estimated from the landmark
