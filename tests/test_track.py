@@ -264,11 +264,11 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                       tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
     n = p.neutral_frame
-    neutral_fit, image.neutral = register_neutral(
+    neutral_track, image.neutral = register_neutral(
         cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[n], lm.confidence[n], lm.points3d[n],
         [_grey_frame(capture, take, c, n) for c in session.cameras], image, p.gamma, p.huber_px, p.iterations,
         p.tolerance)
-    assert neutral_fit.converged and image.neutral.seen.shape == (len(cameras), len(samples))
+    assert neutral_track.converged[0] and image.neutral.seen.shape == (len(cameras), len(samples))
     views_per_sample = (image.neutral.seen > 0).sum(axis=0)
     assert (views_per_sample != 1).all() and views_per_sample.max() >= 3  # a reference needs two views at the frame
     args = (cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[frames], lm.confidence[frames],

@@ -67,19 +67,20 @@ def shading_ratio(values: np.ndarray, reference: np.ndarray, weights: np.ndarray
     x = np.where(w > 0, values, 0.0)
     used = (w > 0).any(axis=1)
     turn = normals - normals0  # (P, 3)
-    light = np.zeros(3)
+    A = (reference[..., None] * turn[None]).reshape(-1, 3)  # x / g - reference = reference (n - n0) . M
+    AtW = A.T * w.ravel()
+    gram = AtW @ A
+    gram += 1e-6 * max(np.trace(gram), 1e-12) * np.eye(3)
+
+    def gains(shading: np.ndarray) -> np.ndarray:  # minimise sum w (x / g - reference s)^2 over 1 / g, per camera
+        inverse = (w * x * reference * shading[None]).sum(1) / np.maximum((w * x**2).sum(1), 1e-12)
+        return np.where(used, 1.0 / np.maximum(inverse, 1e-6), 1.0)
+
+    shading = np.ones(len(turn))
     for _ in range(rounds):
-        target = reference * (1 + turn @ light)[None]
-        inverse = (w * x * target).sum(1) / np.maximum((w * x**2).sum(1), 1e-12)
-        gain = np.where(used, 1.0 / np.maximum(inverse, 1e-6), 1.0)
-        A = (reference[..., None] * turn[None]).reshape(-1, 3)  # x / g - reference = reference (n - n0) . M
-        y = (x / gain[:, None] - reference).ravel()
-        AtW = A.T * w.ravel()
-        gram = AtW @ A
-        light = np.linalg.solve(gram + 1e-6 * max(np.trace(gram), 1e-12) * np.eye(3), AtW @ y)
-    shading = 1 + turn @ light
-    inverse = (w * x * reference * shading[None]).sum(1) / np.maximum((w * x**2).sum(1), 1e-12)
-    return np.where(used, 1.0 / np.maximum(inverse, 1e-6), 1.0), shading
+        gain = gains(shading)
+        shading = 1 + turn @ np.linalg.solve(gram, AtW @ (x / gain[:, None] - reference).ravel())
+    return gains(shading), shading
 
 
 @dataclass
@@ -108,13 +109,12 @@ class PhotometricTerm:
     regions: list[tuple[int, int, int, int] | None] = field(default_factory=list)  # x0, y0, x1, y1 of the planes
     visible: np.ndarray | None = None  # (C, P) weights in [0, 1]
     gain: np.ndarray | None = None  # (C,)
-    appearance: np.ndarray | None = None  # (P,)
+    target: np.ndarray | None = None  # (C, P) or (1, P): what each camera's sample should read, divided by its gain
     # the neutral frame's grey levels per camera (C, P) at each blur, where its cameras saw the samples: set, each
     # camera is compared with itself at that frame instead of with the other cameras (`NeutralReference`)
     neutral: NeutralReference | None = None
     faces: np.ndarray | None = None  # (F, 3) of the last `set_visibility`: the normals of the shading ratio
     blur_px: float | None = None
-    shading: np.ndarray | None = None  # (P,) the diffuse shading's change since the neutral frame
 
     def set_blur(self, blur_px: float) -> None:
         """The image planes at this blur, over each camera's region of the samples it sees (a face is a quarter
@@ -182,18 +182,12 @@ class PhotometricTerm:
         values, _ = self._grey(world[self.samples], False)
         if self.neutral is None:
             gain, appearance = fit_gains(values[..., :1], self.visible, rounds, self.gain)
-            self.gain, self.appearance = gain[:, 0], appearance[:, 0]
+            self.gain, self.target = gain[:, 0], appearance[:, 0][None]
             return
         normals = vertex_normals(world, self.faces)[self.samples]
         reference = self.neutral.values[self.blur_px]
-        self.gain, self.shading = shading_ratio(values[..., 0], reference, self.visible, self.neutral.normals,
-                                                normals, rounds)
-
-    def _target(self) -> np.ndarray:
-        """(C, P) or (1, P): what each camera's sample should read, divided by its gain."""
-        if self.neutral is None:
-            return self.appearance[None]
-        return self.neutral.values[self.blur_px] * self.shading[None]
+        self.gain, shading = shading_ratio(values[..., 0], reference, self.visible, self.neutral.normals, normals, rounds)
+        self.target = reference * shading[None]
 
     def neutral_reference(self, world: np.ndarray, blurs_px: tuple[float, ...]) -> NeutralReference:
         """This frame, on the posed mesh world (N, 3) after `set_visibility`, as the neutral reference of others:
@@ -207,7 +201,7 @@ class PhotometricTerm:
     def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
         """(r (C*P, 1), J (C*P, 1, D) or None, w (C*P,)): residuals in units of sigma, and each one's weight."""
         values, J_px = self._grey(world_samples, J_world is not None)
-        r = (values[..., 0] / self.gain[:, None] - self._target()) / self.sigma
+        r = (values[..., 0] / self.gain[:, None] - self.target) / self.sigma
         w = self.weight * self.visible
         J = None
         if J_world is not None:

@@ -12,7 +12,8 @@ triangulated ones (Umeyama, no scale), so every chunk of frames stands alone.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -21,6 +22,9 @@ from calibration.poses import axis_angle_from_R
 from stages.facemodel.posing import perturbed, posed_mesh
 
 from .photometric import NeutralReference, PhotometricTerm
+
+if TYPE_CHECKING:
+    from .artifact import TakeTrack
 
 
 @dataclass
@@ -190,19 +194,17 @@ class ImageTerm:
 def register_neutral(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray,
                      landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, points3d: np.ndarray,
                      gray: list[np.ndarray | None], image: ImageTerm, gamma: float, huber_px: float, iterations: int,
-                     tolerance: float) -> tuple[FrameFit, NeutralReference]:
+                     tolerance: float) -> tuple[TakeTrack, NeutralReference]:
     """The neutral frame's registration (points (C, 68, 2), confidence (C, 68), points3d (68, 3), its grey
-    images): the landmark fit refined by multi-view consistency, and its grey levels of the samples per camera."""
-    pose = rigid_start(x0[landmarks], points3d)
-    pose = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, pose, np.zeros(len(spread)), gamma,
-                     huber_px, iterations, tolerance, rigid_only=True).pose6
-    fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, pose, np.zeros(len(spread)), gamma,
-                    huber_px, iterations, tolerance)
-    term = PhotometricTerm(cameras, gray, image.samples, image.weight, image.sigma, image.huber)
-    fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points, confidence, fit, term, gamma,
-                             huber_px, iterations, image.tolerance, image.blurs_px, image.rounds, image.min_noise_px)
-    term.set_visibility(posed_mesh(x0, basis, fit.pose6, fit.b), image.faces)
-    return fit, term.neutral_reference(posed_mesh(x0, basis, fit.pose6, fit.b), image.blurs_px)
+    images): a one-frame run of track_frames with multi-view consistency, and its grey levels of the samples per
+    camera."""
+    views = replace(image, gray=[gray], neutral=None)
+    track = track_frames(cameras, x0, basis, spread, landmarks, points[None], confidence[None], points3d[None], gamma,
+                         huber_px, iterations, tolerance, 1, 0, views)
+    world = posed_mesh(x0, basis, track.pose[0], track.b[0])
+    term = views.frame(cameras, 0)
+    term.set_visibility(world, image.faces)
+    return track, term.neutral_reference(world, image.blurs_px)
 
 
 def track_frames(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
