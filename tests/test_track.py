@@ -280,7 +280,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
         scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
-    # measured 2.24 mm landmarks only, 1.93 for the cameras against each other, 1.50 against the neutral frame
+    # measured 2.91 mm landmarks only, 2.39 for the cameras against each other, 1.87 against the neutral frame
     assert errors["neutral"] < 0.85 * errors["landmarks"] and errors["neutral"] < 0.9 * errors["views"]
 
 
