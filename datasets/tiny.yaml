@@ -30,7 +30,7 @@ params:
       cascade_depth: 12
       feature_pool_size: 400
       num_test_splits: 20
-      oversampling_amount: 20  # dlib's: the default 80 takes four times the training, and several tests train tiny's; measured on the demo
+      oversampling_amount: 20  # dlib's: the default 80 takes 3.3 times the training, and several tests train tiny's; measured on the demo
   roi:
     size: 32
   vae:  # a small network for a short run: the test checks the plumbing, the demo the quality

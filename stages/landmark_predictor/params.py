@@ -14,7 +14,7 @@ class TrainerOptions(BaseModel):
     pixel pool and the candidate splits are above dlib's defaults (10, 400, 20): on the demo they bring the points
     from 0.0031 to 0.0027 nme_io and track's vertex error from 0.261 to 0.229 mm; so is the oversampling (dlib's 20):
     80 initial shapes per face take the points from 0.0021 to 0.0018, the vertex error from 0.221 to 0.197 mm and
-    blend_rmse from 0.284 to 0.234, for four times the training (docs/stages/landmarks.md)."""
+    blend_rmse from 0.284 to 0.234, for 3.3 times the training (docs/stages/landmarks.md)."""
 
     model_config = ConfigDict(extra="forbid")
     cascade_depth: int = Field(15, ge=1, le=30, description="regressors in the cascade")
