@@ -37,7 +37,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from .params import TrackParams
     from .photometric import sample_vertices
     from .scoring import score_chunk
-    from .solve import ImageTerm, register_neutral, track_frames
+    from .solve import ImageTerm, register_neutral, track_frames, triangulated_landmarks
 
     p = TrackParams.model_validate(ctx.params)
     capture = ctx.inputs["capture"]
@@ -59,7 +59,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
             n = p.neutral_frame
             if n >= len(lm.points):
                 raise UserError(f"track: neutral_frame {n} is past the end of take {take} ({len(lm.points)} frames)")
-            found = int(np.isfinite(lm.points3d[n]).all(axis=1).sum())
+            found = triangulated_landmarks(lm.points3d[n])
             if found < p.min_landmarks:
                 raise UserError(f"track: take {take}, neutral frame {n}: {found} triangulated landmarks, fewer than "
                                 f"min_landmarks ({p.min_landmarks}); set track.neutral_frame to a frame whose face was "

@@ -37,6 +37,12 @@ class FrameFit:
     converged: bool
 
 
+def triangulated_landmarks(points3d: np.ndarray) -> int:
+    """How many of a frame's landmarks (68, 3) the landmarks stage triangulated: with fewer than min_landmarks the
+    frame is untracked (track_frames), and a neutral frame unusable."""
+    return int(np.isfinite(points3d).all(axis=1).sum())
+
+
 def rigid_start(model_points: np.ndarray, world_points: np.ndarray) -> np.ndarray:
     """pose6 of the rotation and translation taking model points onto world points (least squares, Umeyama)."""
     ok = np.isfinite(world_points).all(axis=1)
@@ -221,7 +227,7 @@ def track_frames(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, sprea
                     np.zeros(T, np.int16), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool))
     pose, b = None, np.zeros(K)
     for t in range(T):
-        if np.isfinite(points3d[t]).all(axis=1).sum() < min_landmarks:
+        if triangulated_landmarks(points3d[t]) < min_landmarks:
             pose = None  # lost: the next tracked frame registers afresh
             continue
         if pose is None:
