@@ -178,6 +178,35 @@ def test_shading_ratio_recovers_the_gains_and_the_light_of_turned_normals():
     assert np.abs(shading - 1).max() > 0.05  # a change the gains alone could not explain
 
 
+def test_the_border_is_the_edges_of_one_face_and_a_seam_is_not_one_through_the_weld():
+    from stages.mesh_geometry import split_seams
+    from stages.track.photometric import border_vertices
+
+    tetrahedron = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
+    assert not border_vertices(tetrahedron, 4).any()  # closed
+    assert border_vertices(tetrahedron[:3], 4).tolist() == [True, False, True, True]  # face 0 3 2 taken off: its rim
+    # a UV per corner: each face its own three vertices, every edge a seam
+    source, split, _ = split_seams(tetrahedron, np.arange(24, dtype=float).reshape(4, 3, 2), 4)
+    assert len(source) == 12 and border_vertices(split, len(source)).all()
+    assert not border_vertices(source[split], len(source)).any()  # on the weld the seams close again
+
+
+def test_image_samples_leave_out_the_lips_rim(tiny):
+    """The procedural head's mesh ends at the lips' inner rim, which the weights move: E_img's samples are drawn
+    from the rest (docs/stages/track.md, "Samples on the mesh's border")."""
+    from stages.facemodel.model import FaceModel
+    from stages.track.photometric import border_vertices, sample_vertices
+
+    model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
+    border = border_vertices(model.welded_faces, len(model.x0))
+    anywhere = sample_vertices(model.basis, model.spread, 1000, weld=model.weld)
+    samples = sample_vertices(model.basis, model.spread, 1000, weld=model.weld, faces=model.welded_faces)
+    inner_lips = model.x0[model.landmarks[60:68]]
+    rim = np.flatnonzero(border)[np.linalg.norm(model.x0[border][:, None] - inner_lips[None], axis=-1).min(1) < 0.005]
+    assert len(rim) >= 20 and np.isin(rim, anywhere).sum() >= 10  # the rim moves: without the faces it is sampled
+    assert not border[samples].any() and len(samples) == len(anywhere)
+
+
 def test_visibility_hides_what_lies_behind_and_what_faces_away():
     from stages.visibility import camera_view
 
@@ -259,7 +288,8 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     p = TrackParams(image_reference="neutral")
     take, frames = "speech01", np.arange(16, 32)
     lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
-    samples = sample_vertices(model.basis, model.spread, p.image_samples, weld=model.weld)
+    samples = sample_vertices(model.basis, model.spread, p.image_samples, weld=model.weld,
+                              faces=model.welded_faces)
     gray = [[_grey_frame(capture, take, c, f) for c in session.cameras] for f in frames]
     image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                       tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
@@ -280,7 +310,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
         scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
-    # measured 2.91 mm landmarks only, 2.39 for the cameras against each other, 1.87 against the neutral frame
+    # measured 2.91 mm landmarks only, 1.92 for the cameras against each other, 0.92 against the neutral frame
     assert errors["neutral"] < 0.85 * errors["landmarks"] and errors["neutral"] < 0.9 * errors["views"]
 
 

@@ -52,7 +52,8 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     started = time.perf_counter()
     if p.objective == "full":
         gray = [[_grey_frame(capture.path, take, cam, f) for cam in session.cameras] for f in frames]
-        samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld)
+        samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld,
+                                  faces=model.welded_faces)
         image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                           tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
         if p.image_reference == "neutral":

@@ -67,7 +67,8 @@ def track_benchmarks() -> list[Result]:
             frames = np.arange(min(int(os.environ.get("FACESTUDIO_BENCH_TRACK_FRAMES", FRAMES)), session.takes[take]))
             lm = LandmarksArtifact.load(folder["landmarks"]).take(take)
             gray = [[_grey_frame(folder["capture"], take, cam, f) for cam in session.cameras] for f in frames]
-            samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld)
+            samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld,
+                                      faces=model.welded_faces)
             truth = ground_truth(folder["capture"])
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)

@@ -18,8 +18,9 @@ class TrackParams(BaseModel):
     objective: Literal["full", "landmarks"] = Field(
         "full", description="full: E_img + landmarks + prior (Eq. 4); landmarks: without E_img")
     image_weight: float = Field(
-        0.3, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a "
-        "chi-square); 0.3: docs/stages/track.md, the weight against the demo's and tiny's errors")
+        3.0, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a "
+        "chi-square); 3: docs/stages/track.md, the weight against the demo's errors since the samples left the mesh's "
+        "border")
     image_reference: Literal["views", "neutral"] = Field(
         "views", description="E_img: views: the cameras against each other (multi-view consistency); neutral: each "
         "camera against itself at the take's neutral frame (the paper's reference from the neutral registration)")

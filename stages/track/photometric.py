@@ -38,15 +38,31 @@ def image_planes(gray: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.merge([image, dx, dy])
 
 
+def border_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(n_vertices,) bool: the vertices on the mesh's open border, an edge that only one face uses (take faces on
+    geometric vertices, `weld[faces]`, so that a UV seam is not a border). Here and not in stages/mesh_geometry.py,
+    which capture and facemodel import: docs/decisions.md, session 22."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    unique, count = np.unique(edges, axis=0, return_counts=True)
+    out = np.zeros(n_vertices, bool)
+    out[unique[count == 1].ravel()] = True
+    return out
+
+
 def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction: float = 0.1,
-                    weld: np.ndarray | None = None) -> np.ndarray:
+                    weld: np.ndarray | None = None, faces: np.ndarray | None = None) -> np.ndarray:
     """Vertex ids whose deformation (each component at one standard deviation) reaches `fraction` of the
     largest: the surface the weights move, where E_img decides them; at most `count`, evenly drawn. With `weld`
-    (a mesh split at UV seams) only geometric vertices, where normals on the welded faces are summed."""
+    (a mesh split at UV seams) only geometric vertices, where normals on the welded faces are summed. With
+    `faces` (on geometric vertices) none on the mesh's open border: such a vertex (the lips' inner rim) has no
+    surface on one side, so its pixel blends in whatever lies behind it, differently in every camera
+    (docs/stages/track.md, "Samples on the mesh's border")."""
     motion = np.sqrt(np.einsum("k,knj->n", spread**2, basis**2))
     keep = motion >= fraction * motion.max()
     if weld is not None:
         keep &= geometric_vertices(weld)
+    if faces is not None:
+        keep &= ~border_vertices(faces, len(keep))
     ids = np.flatnonzero(keep)
     if len(ids) > count:
         ids = ids[np.linspace(0, len(ids) - 1, count).round().astype(np.int64)]
