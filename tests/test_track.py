@@ -268,7 +268,10 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
 
 def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmarks_only(tiny):
     """E_img in the paper's form (`image_reference: neutral`): each camera against itself at the take's neutral
-    frame, registered first, on tiny's chunk; it must lower the vertex error of a landmarks-only solve."""
+    frame, registered first, on tiny's chunk; it must lower the vertex error of a landmarks-only solve, alone and
+    summed with the cameras against each other (`both`)."""
+    from dataclasses import replace
+
     from calibration.exports import read_cameras_json
     from stages.capture.session import Session
     from stages.facemodel.model import FaceModel
@@ -306,12 +309,15 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     gt = ground_truth(capture)
     errors = {}
     views = TrackArtifact.load(tiny.artifact("track")).take(take).slice(frames)  # the stage's default, views
-    for name, track in (("landmarks", track_frames(*args)), ("neutral", track_frames(*args, image)), ("views", views)):
+    both = track_frames(*args, replace(image, with_views=True))  # image_reference: both
+    for name, track in (("landmarks", track_frames(*args)), ("neutral", track_frames(*args, image)), ("views", views),
+                        ("both", both)):
         scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
-    # measured 2.91 mm landmarks only, 1.92 for the cameras against each other, 0.92 against the neutral frame
+    # measured 2.91 mm landmarks only, 1.92 for the cameras against each other, 0.92 against the neutral frame, 1.20 both
     assert errors["neutral"] < 0.85 * errors["landmarks"] and errors["neutral"] < 0.9 * errors["views"]
+    assert errors["both"] < 0.85 * errors["landmarks"]
 
 
 def test_a_neutral_frame_past_the_take_fails_with_its_name(tiny_copy, tmp_path):

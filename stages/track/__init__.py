@@ -4,7 +4,7 @@ A fan-out over the frames of each take, like landmarks; each chunk registers its
 (rigid fit to the triangulated landmarks) and warm-starts the rest, so chunks are cached and computed
 in any order. The objective is the paper's Eq. 4 (solve.py): landmarks, prior and, by default, E_img
 as multi-view photometric consistency (photometric.py; `image_reference: neutral`: each camera against
-itself at the take's neutral frame, which each chunk registers first). run()
+itself at the take's neutral frame, which each chunk registers first; `both`: the two summed). run()
 joins the chunks per take (artifact.py, read by TrackArtifact), records the metrics, draws the report.
 With a synthetic recording's ground truth, each chunk also scores pose, mesh and weights (scoring.py).
 """
@@ -56,7 +56,8 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
                                   faces=model.welded_faces)
         image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                           tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
-        if p.image_reference == "neutral":
+        if p.image_reference in ("neutral", "both"):
+            image.with_views = p.image_reference == "both"
             n = p.neutral_frame
             if n >= len(lm.points):
                 raise UserError(f"track: neutral_frame {n} is past the end of take {take} ({len(lm.points)} frames)")

@@ -10,7 +10,7 @@ cameras agree. The images are blurred (coarse to fine) so that the term sees err
 
 Against a neutral frame (`NeutralReference`, the paper's form, an option): a_v becomes each camera's own grey level
 of the sample at that frame, times the change of diffuse shading as its normal turned (`shading_ratio`), so that a
-point sliding along the surface shows too.
+point sliding along the surface shows too. Both at once (`SummedTerms`, an option): the two terms summed.
 """
 
 from __future__ import annotations
@@ -226,3 +226,31 @@ class PhotometricTerm:
             J = (grad_world[:, :, None, :] @ J_world[None])  # (C, P, 1, D)
             J = J.reshape(-1, 1, J.shape[-1])
         return r.reshape(-1, 1), J, w.ravel()
+
+
+class SummedTerms:
+    """Several image terms over the same samples, summed (`image_reference: both`: the cameras against each other
+    and each against itself at the neutral frame), with PhotometricTerm's interface to the solver."""
+
+    def __init__(self, terms: list[PhotometricTerm]):
+        self.terms = terms
+        self.samples = terms[0].samples
+        self.huber = terms[0].huber
+
+    def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
+        for term in self.terms:
+            term.set_visibility(world, faces)
+
+    def set_blur(self, blur_px: float) -> None:
+        for term in self.terms:
+            term.set_blur(blur_px)
+
+    def set_reference(self, world: np.ndarray) -> None:
+        for term in self.terms:
+            term.set_reference(world)
+
+    def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
+        """Each term's residuals, Jacobians and weights one after the other (PhotometricTerm.residuals)."""
+        parts = [term.residuals(world_samples, J_world) for term in self.terms]
+        J = None if J_world is None else np.concatenate([part[1] for part in parts])
+        return np.concatenate([part[0] for part in parts]), J, np.concatenate([part[2] for part in parts])

@@ -21,7 +21,7 @@ from calibration.camera import Camera
 from calibration.poses import axis_angle_from_R
 from stages.facemodel.posing import perturbed, posed_mesh
 
-from .photometric import NeutralReference, PhotometricTerm
+from .photometric import NeutralReference, PhotometricTerm, SummedTerms
 
 if TYPE_CHECKING:
     from .artifact import TakeTrack
@@ -92,7 +92,8 @@ def _normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray) -> tuple[np.n
 def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
               points: np.ndarray, confidence: np.ndarray, pose6: np.ndarray, b: np.ndarray, gamma: float = 1.0,
               huber_px: float = 3.0, iterations: int = 20, tolerance: float = 1e-7,
-              rigid_only: bool = False, photometric: PhotometricTerm | None = None, landmark_scale: float = 1.0) -> FrameFit:
+              rigid_only: bool = False, photometric: PhotometricTerm | SummedTerms | None = None,
+              landmark_scale: float = 1.0) -> FrameFit:
     """Fit one frame: points (C, 68, 2), confidence (C, 68); pose6, b the start; spread (K,) the
     components' standard deviations. rigid_only: the pose alone, b held (the initial registration).
     photometric: E_img with its references set (photometric.py), added to the landmark and prior terms.
@@ -154,8 +155,8 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
 
 def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, faces: np.ndarray,
                        landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, fit: FrameFit,
-                       term: PhotometricTerm, gamma: float, huber_px: float, iterations: int, image_tolerance: float,
-                       blurs_px: tuple[float, ...], rounds: int, min_noise_px: float) -> FrameFit:
+                       term: PhotometricTerm | SummedTerms, gamma: float, huber_px: float, iterations: int,
+                       image_tolerance: float, blurs_px: tuple[float, ...], rounds: int, min_noise_px: float) -> FrameFit:
     """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine)
     `rounds` alternations of the references (gains and appearances, or against a neutral frame gains and shading
     ratios) and a Levenberg-Marquardt solve, which
@@ -191,10 +192,15 @@ class ImageTerm:
     tolerance: float
     min_noise_px: float  # TrackParams.landmark_noise_px
     neutral: NeutralReference | None = None  # set: each camera against itself at the neutral frame
+    with_views: bool = False  # with `neutral`: the cameras against each other as well (image_reference: both)
 
-    def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm:
-        return PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber,
+    def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm | SummedTerms:
+        term = PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber,
                                neutral=self.neutral)
+        if self.neutral is None or not self.with_views:
+            return term
+        return SummedTerms([PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber),
+                            term])
 
 
 def register_neutral(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray,
