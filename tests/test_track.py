@@ -195,12 +195,12 @@ def test_image_samples_leave_out_the_lips_rim(tiny):
     """The procedural head's mesh ends at the lips' inner rim, which the weights move: E_img's samples are drawn
     from the rest (docs/stages/track.md, "Samples on the mesh's border")."""
     from stages.facemodel.model import FaceModel
-    from stages.track.photometric import border_vertices, sample_vertices
+    from stages.track.photometric import border_vertices, model_samples, sample_vertices
 
     model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
     border = border_vertices(model.welded_faces, len(model.x0))
     anywhere = sample_vertices(model.basis, model.spread, 1000, weld=model.weld)
-    samples = sample_vertices(model.basis, model.spread, 1000, weld=model.weld, faces=model.welded_faces)
+    samples = model_samples(model, 1000)  # the stage's
     inner_lips = model.x0[model.landmarks[60:68]]
     rim = np.flatnonzero(border)[np.linalg.norm(model.x0[border][:, None] - inner_lips[None], axis=-1).min(1) < 0.005]
     assert len(rim) >= 20 and np.isin(rim, anywhere).sum() >= 10  # the rim moves: without the faces it is sampled
@@ -280,7 +280,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     from stages.track import _grey_frame
     from stages.track.artifact import TrackArtifact
     from stages.track.params import TrackParams
-    from stages.track.photometric import sample_vertices
+    from stages.track.photometric import model_samples
     from stages.track.scoring import score_chunk
     from stages.track.solve import ImageTerm, register_neutral, track_frames
 
@@ -291,8 +291,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     p = TrackParams(image_reference="neutral")
     take, frames = "speech01", np.arange(16, 32)
     lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
-    samples = sample_vertices(model.basis, model.spread, p.image_samples, weld=model.weld,
-                              faces=model.welded_faces)
+    samples = model_samples(model, p.image_samples)
     gray = [[_grey_frame(capture, take, c, f) for c in session.cameras] for f in frames]
     image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                       tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)

@@ -35,7 +35,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from stages.landmarks.artifact import LandmarksArtifact
 
     from .params import TrackParams
-    from .photometric import sample_vertices
+    from .photometric import model_samples
     from .scoring import score_chunk
     from .solve import ImageTerm, register_neutral, track_frames, triangulated_landmarks
 
@@ -52,8 +52,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     started = time.perf_counter()
     if p.objective == "full":
         gray = [[_grey_frame(capture.path, take, cam, f) for cam in session.cameras] for f in frames]
-        samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld,
-                                  faces=model.welded_faces)
+        samples = model_samples(model, p.image_samples)
         image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
                           tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
         if p.image_reference in ("neutral", "both"):

@@ -43,7 +43,7 @@ def track_benchmarks() -> list[Result]:
 
     from . import _grey_frame
     from .params import TrackParams
-    from .photometric import sample_vertices
+    from .photometric import model_samples
     from .scoring import score_chunk
     from .solve import ImageTerm, track_frames
 
@@ -67,8 +67,7 @@ def track_benchmarks() -> list[Result]:
             frames = np.arange(min(int(os.environ.get("FACESTUDIO_BENCH_TRACK_FRAMES", FRAMES)), session.takes[take]))
             lm = LandmarksArtifact.load(folder["landmarks"]).take(take)
             gray = [[_grey_frame(folder["capture"], take, cam, f) for cam in session.cameras] for f in frames]
-            samples = sample_vertices(model.basis, spread, p.image_samples, weld=model.weld,
-                                      faces=model.welded_faces)
+            samples = model_samples(model, p.image_samples)
             truth = ground_truth(folder["capture"])
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)

@@ -16,6 +16,7 @@ point sliding along the surface shows too. Both at once (`SummedTerms`, an optio
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -24,6 +25,9 @@ from calibration.camera import Camera
 from stages.imaging import fit_gains, sample_bilinear
 from stages.mesh_geometry import geometric_vertices, vertex_normals
 from stages.visibility import camera_view
+
+if TYPE_CHECKING:
+    from stages.facemodel.model import FaceModel
 
 
 def image_planes(gray: np.ndarray, sigma: float) -> np.ndarray:
@@ -67,6 +71,11 @@ def sample_vertices(basis: np.ndarray, spread: np.ndarray, count: int, fraction:
     if len(ids) > count:
         ids = ids[np.linspace(0, len(ids) - 1, count).round().astype(np.int64)]
     return ids
+
+
+def model_samples(model: FaceModel, count: int) -> np.ndarray:
+    """E_img's sample vertices on a face model: `sample_vertices` over its geometric vertices, none on its border."""
+    return sample_vertices(model.basis, model.spread, count, weld=model.weld, faces=model.welded_faces)
 
 
 def shading_ratio(values: np.ndarray, reference: np.ndarray, weights: np.ndarray, normals0: np.ndarray,
@@ -151,11 +160,9 @@ class PhotometricTerm:
             self.planes.append(image_planes(g[y0:y1, x0:x1], blur_px))
             self.regions.append((x0, y0, x1, y1))
 
-    def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
-        """Which camera sees which sample on the posed mesh world (N, 3) with faces on its geometric vertices
-        (FaceModel.welded_faces: no crease in the normals at a UV seam); a sample counts where two or more do, or,
-        against a neutral frame, in each camera that sees it now and saw it there."""
-        self.faces = faces
+    def camera_views(self, world: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Each camera's view of the samples on the posed mesh world (N, 3): weights (C, P), the cosine of the
+        viewing angle where the camera sees the sample (0 elsewhere), and pixels (C, P, 2)."""
         normals = vertex_normals(world, faces)[self.samples]
         points = world[self.samples]
         w = np.zeros((len(self.cameras), len(self.samples)))
@@ -168,6 +175,16 @@ class PhotometricTerm:
             view = camera_view(cam, world, faces, points, normals, min_cos=self.min_cos, vertex_px=px,
                                points_px=samples_px[c])
             w[c] = np.where(view.visible, view.cos, 0.0)  # foreshortened samples blur more: trust them less
+        return w, samples_px
+
+    def set_visibility(self, world: np.ndarray, faces: np.ndarray,
+                       views: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Which camera sees which sample on the posed mesh world (N, 3) with faces on its geometric vertices
+        (FaceModel.welded_faces: no crease in the normals at a UV seam); a sample counts where two or more do, or,
+        against a neutral frame, in each camera that sees it now and saw it there. views: `camera_views` of the
+        same mesh, where another term over these samples and cameras has them."""
+        self.faces = faces
+        w, samples_px = views if views is not None else self.camera_views(world, faces)
         if self.neutral is None:
             self.visible = w * ((w > 0).sum(axis=0) >= 2)
         else:
@@ -229,8 +246,8 @@ class PhotometricTerm:
 
 
 class SummedTerms:
-    """Several image terms over the same samples, summed (`image_reference: both`: the cameras against each other
-    and each against itself at the neutral frame), with PhotometricTerm's interface to the solver."""
+    """Several image terms over the same samples and cameras, summed (`image_reference: both`: the cameras against
+    each other and each against itself at the neutral frame), with PhotometricTerm's interface to the solver."""
 
     def __init__(self, terms: list[PhotometricTerm]):
         self.terms = terms
@@ -238,8 +255,9 @@ class SummedTerms:
         self.huber = terms[0].huber
 
     def set_visibility(self, world: np.ndarray, faces: np.ndarray) -> None:
+        views = self.terms[0].camera_views(world, faces)  # one depth test per camera for all the terms
         for term in self.terms:
-            term.set_visibility(world, faces)
+            term.set_visibility(world, faces, views)
 
     def set_blur(self, blur_px: float) -> None:
         for term in self.terms:

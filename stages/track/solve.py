@@ -183,7 +183,7 @@ class ImageTerm:
 
     gray: list[list[np.ndarray | None]]  # per frame, per camera (H, W) uint8 (None: missing)
     faces: np.ndarray  # (F, 3) of the model, on its geometric vertices (FaceModel.welded_faces)
-    samples: np.ndarray  # (P,) vertex ids (photometric.sample_vertices)
+    samples: np.ndarray  # (P,) vertex ids (photometric.model_samples)
     weight: float
     sigma: float
     huber: float
