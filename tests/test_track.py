@@ -293,8 +293,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
     samples = model_samples(model, p.image_samples)
     gray = [[_grey_frame(capture, take, c, f) for c in session.cameras] for f in frames]
-    image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
-                      tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
+    image = ImageTerm.from_params(gray, model.welded_faces, samples, p)
     n = p.neutral_frame
     neutral_track, image.neutral = register_neutral(
         cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[n], lm.confidence[n], lm.points3d[n],

@@ -53,10 +53,8 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     if p.objective == "full":
         gray = [[_grey_frame(capture.path, take, cam, f) for cam in session.cameras] for f in frames]
         samples = model_samples(model, p.image_samples)
-        image = ImageTerm(gray, model.welded_faces, samples, p.image_weight, p.image_sigma, p.image_huber,
-                          tuple(p.image_blur_px), p.image_rounds, p.image_tolerance, p.landmark_noise_px)
+        image = ImageTerm.from_params(gray, model.welded_faces, samples, p)
         if p.image_reference in ("neutral", "both"):
-            image.with_views = p.image_reference == "both"
             n = p.neutral_frame
             if n >= len(lm.points):
                 raise UserError(f"track: neutral_frame {n} is past the end of take {take} ({len(lm.points)} frames)")

@@ -75,9 +75,7 @@ def track_benchmarks() -> list[Result]:
                 for objective in ("landmarks", "full"):
                     image = None
                     if objective == "full":
-                        image = ImageTerm([[g[i] for i in pick] for g in gray], model.welded_faces, samples, p.image_weight,
-                                          p.image_sigma, p.image_huber, tuple(p.image_blur_px), p.image_rounds,
-                                          p.image_tolerance, p.landmark_noise_px)
+                        image = ImageTerm.from_params([[g[i] for i in pick] for g in gray], model.welded_faces, samples, p)
                     t0 = time.perf_counter()
                     track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames][:, pick],
                                          lm.confidence[frames][:, pick], lm.points3d[frames], p.gamma, p.huber_px,

@@ -25,6 +25,7 @@ from .photometric import NeutralReference, PhotometricTerm, SummedTerms
 
 if TYPE_CHECKING:
     from .artifact import TakeTrack
+    from .params import TrackParams
 
 
 @dataclass
@@ -193,6 +194,13 @@ class ImageTerm:
     min_noise_px: float  # TrackParams.landmark_noise_px
     neutral: NeutralReference | None = None  # set: each camera against itself at the neutral frame
     with_views: bool = False  # with `neutral`: the cameras against each other as well (image_reference: both)
+
+    @classmethod
+    def from_params(cls, gray: list[list[np.ndarray | None]], faces: np.ndarray, samples: np.ndarray,
+                    p: TrackParams) -> ImageTerm:
+        """E_img as the stage's params set it (the reference against the neutral frame is registered apart)."""
+        return cls(gray, faces, samples, p.image_weight, p.image_sigma, p.image_huber, tuple(p.image_blur_px),
+                   p.image_rounds, p.image_tolerance, p.landmark_noise_px, with_views=p.image_reference == "both")
 
     def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm | SummedTerms:
         term = PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber,
