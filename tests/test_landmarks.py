@@ -287,3 +287,39 @@ def test_the_actor_predictor_trained_on_upscaled_faces_places_points_between_pix
         assert len(entry["faces"]) == len(expected)
         for face, (_, _, points) in zip(entry["faces"], expected):
             np.testing.assert_allclose(face["points"], points, atol=0.006)  # the file's two decimals
+
+
+def test_trainings_side_by_side_give_the_predictor_and_curve_of_trainings_one_after_another(tiny, tmp_path):
+    """train_actor_predictor's trainings run in worker processes: with two workers, the final model (byte for byte),
+    the learning curve and the figures are those of one worker, and the progress counts every training once."""
+    import cv2
+
+    from pipeline.context import Progress
+    from pipeline.spec import load_dataset
+    from stages.landmark_files import read_annotation_folder
+    from stages.landmark_predictor.ert import BoxConvention, train_actor_predictor
+    from stages.landmark_predictor.model import heldout_split
+    from stages.landmark_predictor.params import PredictorParams
+
+    annotations = read_annotation_folder(tiny.artifact("capture") / "landmarks")
+    images = [np.ascontiguousarray(cv2.imread(str(a.image))[:, :, ::-1]) for a in annotations]
+    points = np.stack([a.points for a in annotations])
+    heldout = heldout_split([f"{a.image.parent.parent.name}/{a.image.parent.name}/{int(a.image.stem)}"
+                             for a in annotations], 0.34, 0)
+    options = PredictorParams.model_validate(
+        load_dataset(REPO / "datasets" / "tiny.yaml").params["landmark_predictor"]).trainer.model_dump()
+    seen = {}
+    results = {}
+    for workers in (1, 2):
+        steps = []
+        progress = Progress(lambda description, done, total: steps.append((done, total)))
+        results[workers] = train_actor_predictor(images, points, heldout, options, BoxConvention(), 0, workers, 4,
+                                                 (0.5, 1.0), progress)
+        results[workers].model.save(str(tmp_path / f"{workers}.dat"))
+        seen[workers] = steps
+    assert (tmp_path / "1.dat").read_bytes() == (tmp_path / "2.dat").read_bytes()
+    assert results[1].curve == results[2].curve
+    assert [row["faces"] for row in results[1].curve] == [round(0.5 * (~heldout).sum()), (~heldout).sum()]
+    assert results[1].heldout_nme == results[2].heldout_nme == results[1].curve[-1]["heldout_nme"]
+    assert 0 < results[1].train_nme < results[1].heldout_nme < 0.05
+    assert seen[1] == seen[2] == [(0, 3), (1, 3), (2, 3), (3, 3)]  # the final one and the curve's two

@@ -58,9 +58,8 @@ def run(ctx: StageContext) -> None:
     ids = [frame_id(folder, a.image) for a in annotations]
     heldout = heldout_split(ids, p.heldout_fraction, p.seed)
     convention = BoxConvention()
-    ctx.progress.start(1, "train")
-    result = train_actor_predictor(images, points, heldout, p.trainer.model_dump(), convention, p.seed, p.threads,
-                                   p.upscale)
+    result = train_actor_predictor(images, points, heldout, p.trainer.model_dump(), convention, p.seed, p.workers,
+                                   p.upscale, progress=ctx.progress)
     result.model.save(str(ctx.out_dir / ACTOR_FILE))
     trained = TrainedPredictor("actor", "trained on this actor's annotated frames", convention,
                                [i for i in ids if i], [i for i, h in zip(ids, heldout) if i and h], result.curve,

@@ -211,20 +211,19 @@ class TrainingResult:
     seconds: float
 
 
-def _training_options(options: dict, seed: int, threads: int):
+def _training_options(options: dict, seed: int):
     import dlib
 
     opts = dlib.shape_predictor_training_options()
     for name, value in options.items():
         setattr(opts, name, value)
     opts.random_seed = str(seed)
-    opts.num_threads = threads
+    opts.num_threads = 1  # dlib's threads slow its trainer here: trainings run side by side instead (train_actor_predictor)
     opts.be_verbose = False
     return opts
 
 
-def _train(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, options: dict, seed: int, threads: int,
-           upscale: int):
+def _train(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, options: dict, seed: int, upscale: int):
     """dlib's trainer on each face's upscaled crop, its points there (dlib rounds them to the crop's whole pixels)."""
     import dlib
 
@@ -235,7 +234,7 @@ def _train(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, opti
         crops.append(crop)
         objects.append([dlib.full_object_detection(_rectangle(_crop_box(box, origin, upscale)),
                                                    [dlib.point(int(x), int(y)) for x, y in parts])])
-    return dlib.train_shape_predictor(crops, objects, _training_options(options, seed, threads))
+    return dlib.train_shape_predictor(crops, objects, _training_options(options, seed))
 
 
 def _mean_nme(model, images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, upscale: int) -> float:
@@ -243,30 +242,62 @@ def _mean_nme(model, images: list[np.ndarray], boxes: np.ndarray, points: np.nda
     return float(nme_io(predicted, points).mean())
 
 
+def _training_job(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, options: dict, seed: int,
+                  upscale: int, test: tuple[list[np.ndarray], np.ndarray, np.ndarray] | None, score: bool):
+    """One training (in a worker process or here): the model and, with `score`, its nme_io on its own faces and on
+    `test` (images, boxes, points) where given."""
+    model = _train(images, boxes, points, options, seed, upscale)
+    row = None
+    if score:
+        row = {"faces": len(images), "train_nme": _mean_nme(model, images, boxes, points, upscale)}
+        if test is not None:
+            row["heldout_nme"] = _mean_nme(model, *test, upscale)
+    return model, row
+
+
 def train_actor_predictor(images: list[np.ndarray], points: np.ndarray, heldout: np.ndarray, options: dict,
-                          convention: BoxConvention, seed: int = 0, threads: int = 2, upscale: int = UPSCALE,
-                          curve_fractions: tuple[float, ...] = (0.25, 0.5, 1.0)) -> TrainingResult:
+                          convention: BoxConvention, seed: int = 0, workers: int = 2, upscale: int = UPSCALE,
+                          curve_fractions: tuple[float, ...] = (0.25, 0.5, 1.0), progress=None) -> TrainingResult:
     """Train on the annotated faces not held out; measure on both; retrain the final model on all.
 
     images: one RGB image per face; points (N, 68, 2); heldout (N,) bool. The learning curve trains on
-    growing subsets of the training faces, so a reviewer sees whether more annotation would pay.
+    growing subsets of the training faces, so a reviewer sees whether more annotation would pay. The trainings
+    are independent: `workers` of them run at a time, each in its own process on one dlib thread (on the demo one
+    thread trained in 64 s what dlib's two took 86 s for, and two side by side took 85 s; a thread count changes the
+    model's last bits, the worker count does not). progress: a pipeline.context.Progress (start, advance) or None.
     """
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
     started = time.perf_counter()
     boxes = convention.box(points)
     train = np.flatnonzero(~heldout)
     test = np.flatnonzero(heldout)
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(train)
-    curve = []
-    train_nme, heldout_nme = float("nan"), None
-    for fraction in curve_fractions:
-        subset = np.sort(order[:max(2, int(round(fraction * len(order))))])
-        chosen = [images[i] for i in subset]
-        model = _train(chosen, boxes[subset], points[subset], options, seed, threads, upscale)
-        row = {"faces": int(len(subset)), "train_nme": _mean_nme(model, chosen, boxes[subset], points[subset], upscale)}
-        if len(test):
-            row["heldout_nme"] = _mean_nme(model, [images[i] for i in test], boxes[test], points[test], upscale)
-        curve.append(row)
-        train_nme, heldout_nme = row["train_nme"], row.get("heldout_nme")
-    final = _train(images, boxes, points, options, seed, threads, upscale) if len(test) else model
-    return TrainingResult(final, train_nme, heldout_nme, curve, time.perf_counter() - started)
+    order = np.random.default_rng(seed).permutation(train)
+    test_set = ([images[i] for i in test], boxes[test], points[test]) if len(test) else None
+    jobs = {}  # name -> the job's face ids and whether to score it; the largest first, so that the workers finish together
+    if len(test):
+        jobs["final"] = (np.arange(len(images)), False)
+    for fraction in sorted(curve_fractions, reverse=True):
+        jobs[fraction] = (np.sort(order[:max(2, int(round(fraction * len(order))))]), True)
+    args = {name: ([images[i] for i in ids], boxes[ids], points[ids], options, seed, upscale, test_set, score)
+            for name, (ids, score) in jobs.items()}
+    if progress is not None:
+        progress.start(len(jobs), "train the learning curve's predictors and the final one")
+    results = {}
+    if min(workers, len(jobs)) <= 1:
+        for name, a in args.items():
+            results[name] = _training_job(*a)
+            if progress is not None:
+                progress.advance()
+    else:
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_training_job, *a): name for name, a in args.items()}
+            for future in as_completed(futures):
+                results[futures[future]] = future.result()
+                if progress is not None:
+                    progress.advance()
+    curve = [results[fraction][1] for fraction in curve_fractions]
+    last = results[curve_fractions[-1]]
+    final = results["final"][0] if len(test) else last[0]
+    return TrainingResult(final, last[1]["train_nme"], last[1].get("heldout_nme"), curve, time.perf_counter() - started)

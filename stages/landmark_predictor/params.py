@@ -34,7 +34,9 @@ class PredictorParams(BaseModel):
     min_faces: int = Field(20, ge=2, description="annotated faces the actor predictor needs")
     heldout_fraction: float = Field(0.2, ge=0.0, lt=0.9, description="annotated frames kept out of training for its figures")
     seed: int = Field(0, description="the trainer's random seed and the held-out split")
-    threads: int = Field(2, ge=1, description="trainer threads")
+    workers: int = Field(2, ge=1, description=(
+        "trainings (the learning curve's and the final one) run side by side, each in its own process on one dlib "
+        "thread"))
     upscale: int = Field(UPSCALE, ge=1, le=8, description=(
         "the trainer and the trained model see each face this many times finer than the image: dlib holds points as "
         "whole pixels, so the points come to 1/upscale px"))
