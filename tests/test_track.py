@@ -154,6 +154,60 @@ def test_photometric_jacobian_matches_finite_differences(model, reference):
         assert np.median(np.abs(numeric - J[:, 0, k])) < 0.05 * np.median(np.abs(J[:, 0, k])), k
 
 
+def test_summed_terms_sample_one_set_of_planes_as_each_term_alone_would(model):
+    """image_reference both: SummedTerms blurs each camera once, over the union of its terms' regions, and samples it
+    once per evaluation; each term's residuals, Jacobians and weights are still those it gives alone over its own
+    region, bit for bit, also where the terms see different samples and a camera only one of them uses."""
+    from stages.mesh_geometry import vertex_normals
+    from stages.track.photometric import NeutralReference, PhotometricTerm, SummedTerms
+
+    x0, basis, _, spread = model
+    rng = np.random.default_rng(8)
+    cameras = _cameras(4)
+    images = [_smooth_image(rng) for _ in cameras]
+    samples = np.arange(0, 200, 2)
+    faces = rng.integers(0, len(x0), (300, 3))
+    pose, b = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.05]), spread * rng.normal(size=15)
+    world = posed_mesh(x0, basis, pose, b)
+    pixels = np.stack([cam.project(world)[samples] for cam in cameras])
+    seen = np.ones((len(cameras), len(samples)))
+    seen[:3, 80:] = 0  # the last 20 samples in the last camera only: the cameras against each other drop them
+    neutral_seen = seen.copy()
+    neutral_seen[0] = 0  # at the neutral frame: no sample in the first camera, the second half elsewhere
+    neutral_seen[:, :len(samples) // 2] = 0
+    elsewhere = posed_mesh(x0, basis, pose, b + spread * rng.normal(size=15))
+
+    def terms() -> tuple[PhotometricTerm, PhotometricTerm]:
+        views = PhotometricTerm(cameras, images, samples, 3.0, 0.02, 2.0)
+        neutral = PhotometricTerm(cameras, images, samples, 3.0, 0.02, 2.0)
+        neutral.set_blur(1.5)
+        values = neutral._grey(elsewhere[samples], False, np.ones(len(cameras), bool))[0][..., 0]
+        neutral.neutral = NeutralReference({1.5: values}, neutral_seen, vertex_normals(elsewhere, faces)[samples])
+        for term in (views, neutral):
+            term.set_visibility(world, faces, (seen, pixels))
+        return views, neutral
+
+    moved = posed_mesh(x0, basis, pose, b + 0.3 * spread, samples, jacobian=True)
+    alone = []
+    for term in terms():
+        term.set_blur(1.5)
+        term.set_reference(world)
+        alone.append(term.residuals(*moved))
+    summed = SummedTerms(list(terms()))
+    summed.set_blur(1.5)
+    summed.set_reference(world)
+    assert all(term.planes is summed.terms[0].planes for term in summed.terms)
+    own = terms()[0]
+    own.set_blur(1.5)
+    assert summed.terms[0].regions[3] != own.regions[3]  # in the last camera the union holds more than views' own
+    r, J, w = summed.residuals(*moved)
+    assert np.array_equal(w, np.concatenate([part[2] for part in alone]))
+    used = w > 0
+    assert 0.3 < used.mean() < 0.9  # the two terms see different observations
+    np.testing.assert_array_equal(r[used], np.concatenate([part[0] for part in alone])[used])
+    np.testing.assert_array_equal(J[used], np.concatenate([part[1] for part in alone])[used])
+
+
 def test_shading_ratio_recovers_the_gains_and_the_light_of_turned_normals():
     """Against a neutral frame, each camera's samples are its neutral grey levels times its gain times the change
     of a Lambertian shading as the normals turn: shading_ratio recovers both from the values alone."""

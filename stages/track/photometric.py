@@ -141,14 +141,16 @@ class PhotometricTerm:
     faces: np.ndarray | None = None  # (F, 3) of the last `set_visibility`: the normals of the shading ratio
     blur_px: float | None = None
 
-    def set_blur(self, blur_px: float) -> None:
+    def set_blur(self, blur_px: float, boxes: list[tuple[int, int, int, int] | None] | None = None) -> None:
         """The image planes at this blur, over each camera's region of the samples it sees (a face is a quarter
         of a frame), with a margin for the blur kernel's reach (4 sigma), Sobel's and bilinear's pixel, and moves
         of the geometry in the solve of up to 8 px: inside it the planes are those of the whole image. Before
-        `set_visibility`, over the whole images."""
+        `set_visibility`, over the whole images. boxes: per camera x0, y0, x1, y1 to cover instead (SummedTerms:
+        the union of its terms')."""
         self.blur_px = blur_px
         margin = int(np.ceil(4 * blur_px)) + 10
-        boxes = self.seen_boxes or [None if g is None else (0, 0, g.shape[1], g.shape[0]) for g in self.gray]
+        if boxes is None:
+            boxes = self.seen_boxes or [None if g is None else (0, 0, g.shape[1], g.shape[0]) for g in self.gray]
         self.planes, self.regions = [], []
         for g, box in zip(self.gray, boxes):
             if g is None or box is None:
@@ -195,11 +197,15 @@ class PhotometricTerm:
             low, high = (np.floor(seen.min(0)), np.ceil(seen.max(0)) + 1) if len(seen) else (None, None)
             self.seen_boxes.append(None if low is None else (int(low[0]), int(low[1]), int(high[0]), int(high[1])))
 
-    def _grey(self, world_samples: np.ndarray, jacobian: bool):
+    def _grey(self, world_samples: np.ndarray, jacobian: bool, cameras: np.ndarray | None = None):
+        """The planes (grey level, x and y derivatives) at the samples' projections (C, P, 3), and with `jacobian`
+        the projections' Jacobians (C, P, 2, 3); zero in the cameras left out: those that see no sample, or those
+        not in `cameras` (C,) bool where given."""
+        cameras = (self.visible > 0).any(axis=1) if cameras is None else cameras
         values = np.zeros((len(self.cameras), len(self.samples), 3))
         J_px = np.zeros((len(self.cameras), len(self.samples), 2, 3)) if jacobian else None
         for c, cam in enumerate(self.cameras):
-            if not (self.visible[c] > 0).any():
+            if not cameras[c]:
                 continue
             if jacobian:
                 px, J_px[c] = cam.project(world_samples, jacobian=True)
@@ -231,9 +237,11 @@ class PhotometricTerm:
             values[blur] = np.nan_to_num(self._grey(world[self.samples], False)[0][..., 0])  # NaN: not projected
         return NeutralReference(values, self.visible, vertex_normals(world, self.faces)[self.samples])
 
-    def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
-        """(r (C*P, 1), J (C*P, 1, D) or None, w (C*P,)): residuals in units of sigma, and each one's weight."""
-        values, J_px = self._grey(world_samples, J_world is not None)
+    def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None,
+                  grey: tuple[np.ndarray, np.ndarray | None] | None = None):
+        """(r (C*P, 1), J (C*P, 1, D) or None, w (C*P,)): residuals in units of sigma, and each one's weight.
+        grey: `_grey` of these samples where another term over the same planes has sampled them."""
+        values, J_px = grey if grey is not None else self._grey(world_samples, J_world is not None)
         r = (values[..., 0] / self.gain[:, None] - self.target) / self.sigma
         w = self.weight * self.visible
         J = None
@@ -243,6 +251,14 @@ class PhotometricTerm:
             J = (grad_world[:, :, None, :] @ J_world[None])  # (C, P, 1, D)
             J = J.reshape(-1, 1, J.shape[-1])
         return r.reshape(-1, 1), J, w.ravel()
+
+
+def _union_box(boxes: tuple[tuple[int, int, int, int] | None, ...]) -> tuple[int, int, int, int] | None:
+    """The smallest x0, y0, x1, y1 box that holds the given ones (None: no box)."""
+    found = np.array([box for box in boxes if box is not None]).reshape(-1, 4)
+    if not len(found):
+        return None
+    return (*(int(v) for v in found[:, :2].min(axis=0)), *(int(v) for v in found[:, 2:].max(axis=0)))
 
 
 class SummedTerms:
@@ -260,15 +276,25 @@ class SummedTerms:
             term.set_visibility(world, faces, views)
 
     def set_blur(self, blur_px: float) -> None:
-        for term in self.terms:
-            term.set_blur(blur_px)
+        """One set of planes for all the terms, over the union of the regions their samples take (inside each
+        term's own region and margin, the planes of the whole image as before)."""
+        boxes = None  # before set_visibility: the whole images
+        if all(term.seen_boxes for term in self.terms):
+            boxes = [_union_box(per_camera) for per_camera in zip(*[term.seen_boxes for term in self.terms])]
+        first = self.terms[0]
+        first.set_blur(blur_px, boxes)
+        for term in self.terms[1:]:
+            term.planes, term.regions, term.blur_px = first.planes, first.regions, blur_px
 
     def set_reference(self, world: np.ndarray) -> None:
         for term in self.terms:
             term.set_reference(world)
 
     def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
-        """Each term's residuals, Jacobians and weights one after the other (PhotometricTerm.residuals)."""
-        parts = [term.residuals(world_samples, J_world) for term in self.terms]
+        """Each term's residuals, Jacobians and weights one after the other (PhotometricTerm.residuals), from one
+        sampling of the planes in every camera that one of them uses."""
+        cameras = np.any([(term.visible > 0).any(axis=1) for term in self.terms], axis=0)
+        grey = self.terms[0]._grey(world_samples, J_world is not None, cameras)
+        parts = [term.residuals(world_samples, J_world, grey) for term in self.terms]
         J = None if J_world is None else np.concatenate([part[1] for part in parts])
         return np.concatenate([part[0] for part in parts]), J, np.concatenate([part[2] for part in parts])
