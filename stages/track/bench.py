@@ -1,6 +1,7 @@
 """Track benchmarks on a synthetic preset (FACESTUDIO_BENCH_PRESET, default demo): frames per second of the
-solve on 2 cores for landmarks-only and the full objective (E_img), against the camera count (6, 12 and
-32: the studio preset's). The 32-camera case cycles the preset's cameras, so the cost of 32 views is
+solve on 2 cores for landmarks-only and the full objective (E_img as the defaults set it, `full`, and with each other
+image_reference, `full-<reference>`, its neutral registration inside the time as in a chunk of the stage), against
+the camera count (6, 12 and 32: the studio preset's). The 32-camera case cycles the preset's cameras, so the cost of 32 views is
 measured on real frames. FACESTUDIO_BENCH_STORE reuses a store that has the preset's stages up to
 facemodel and landmarks (default: a fresh temporary one).
 
@@ -45,7 +46,7 @@ def track_benchmarks() -> list[Result]:
     from .params import TrackParams
     from .photometric import model_samples
     from .scoring import score_chunk
-    from .solve import ImageTerm, track_frames
+    from .solve import ImageTerm, register_neutral, track_frames
 
     preset = os.environ.get("FACESTUDIO_BENCH_PRESET", "demo")
     dataset = load_dataset(REPO / "datasets" / f"{preset}.yaml")
@@ -67,16 +68,26 @@ def track_benchmarks() -> list[Result]:
             frames = np.arange(min(int(os.environ.get("FACESTUDIO_BENCH_TRACK_FRAMES", FRAMES)), session.takes[take]))
             lm = LandmarksArtifact.load(folder["landmarks"]).take(take)
             gray = [[_grey_frame(folder["capture"], take, cam, f) for cam in session.cameras] for f in frames]
+            neutral_gray = [_grey_frame(folder["capture"], take, cam, p.neutral_frame) for cam in session.cameras]
             samples = model_samples(model, p.image_samples)
             truth = ground_truth(folder["capture"])
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
                 cameras = [all_cameras[i] for i in pick]
-                for objective in ("landmarks", "full"):
+                # the full objective as the defaults set it, then with the other image references
+                others = [r for r in ("views", "neutral", "both") if r != p.image_reference]
+                for objective in ["landmarks", "full", *(f"full-{r}" for r in others)]:
                     image = None
-                    if objective == "full":
-                        image = ImageTerm.from_params([[g[i] for i in pick] for g in gray], model.welded_faces, samples, p)
                     t0 = time.perf_counter()
+                    if objective != "landmarks":
+                        q = p.model_copy(update={"image_reference": objective[5:] or p.image_reference})
+                        image = ImageTerm.from_params([[g[i] for i in pick] for g in gray], model.welded_faces, samples, q)
+                        if q.image_reference != "views":  # as each chunk of the stage does, inside the time
+                            n = q.neutral_frame
+                            _, image.neutral = register_neutral(
+                                cameras, model.x0, model.basis, spread, model.landmarks, lm.points[n][pick],
+                                lm.confidence[n][pick], lm.points3d[n], [neutral_gray[i] for i in pick], image,
+                                q.gamma, q.huber_px, q.iterations, q.tolerance)
                     track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames][:, pick],
                                          lm.confidence[frames][:, pick], lm.points3d[frames], p.gamma, p.huber_px,
                                          p.iterations, p.tolerance, p.min_landmarks, p.max_gap, image)
@@ -88,7 +99,7 @@ def track_benchmarks() -> list[Result]:
                         scores = score_chunk(truth, folder["capture"] / "rig", take, frames, cameras, model, track)
                         details.update({k: float(np.sqrt(np.nanmean(scores[k] ** 2)))
                                         for k in ("vertex_rmse_mm", "rot_err_deg", "trans_err_mm")})
+                    target = "> 3 with 12 cameras (goal >= 10)" if count == 12 and "-" not in objective else None
                     results.append({"name": f"track.fps.{preset}.{objective}.cameras{count}", "value": fps, "unit": "fps",
-                                    "target": "> 3 with 12 cameras (goal >= 10)" if count == 12 else None,
-                                    "details": details})
+                                    "target": target, "details": details})
     return results
