@@ -312,7 +312,7 @@ def test_trainings_side_by_side_give_the_predictor_and_curve_of_trainings_one_af
     results = {}
     for workers in (1, 2):
         steps = []
-        progress = Progress(lambda description, done, total: steps.append((done, total)))
+        progress = Progress(lambda description, done, total, steps=steps: steps.append((done, total)))
         results[workers] = train_actor_predictor(images, points, heldout, options, BoxConvention(), 0, workers, 4,
                                                  (0.5, 1.0), progress)
         results[workers].model.save(str(tmp_path / f"{workers}.dat"))
