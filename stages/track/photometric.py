@@ -214,11 +214,12 @@ class PhotometricTerm:
             values[c] = sample_bilinear(self.planes[c], px - self.regions[c][:2], np.float64)
         return values, J_px
 
-    def set_reference(self, world: np.ndarray, rounds: int = 3) -> None:
+    def set_reference(self, world: np.ndarray, rounds: int = 3, values: np.ndarray | None = None) -> None:
         """Gains and appearances that best explain the samples on the posed mesh world (N, 3) (alternating closed
         forms). Against a neutral frame, the appearances are its grey levels in each camera, times the change of
-        diffuse shading its normals have undergone (`shading_ratio`), and the gains and the light are solved."""
-        values, _ = self._grey(world[self.samples], False)
+        diffuse shading its normals have undergone (`shading_ratio`), and the gains and the light are solved.
+        values: `_grey` of the samples there, where another term over the same planes has sampled them."""
+        values = self._grey(world[self.samples], False)[0] if values is None else values
         if self.neutral is None:
             gain, appearance = fit_gains(values[..., :1], self.visible, rounds, self.gain)
             self.gain, self.target = gain[:, 0], appearance[:, 0][None]
@@ -287,14 +288,18 @@ class SummedTerms:
             term.planes, term.regions, term.blur_px = first.planes, first.regions, blur_px
 
     def set_reference(self, world: np.ndarray) -> None:
+        values, _ = self.terms[0]._grey(world[self.samples], False, self._cameras())
         for term in self.terms:
-            term.set_reference(world)
+            term.set_reference(world, values=values)
+
+    def _cameras(self) -> np.ndarray:
+        """(C,) bool: the cameras in which one of the terms sees a sample."""
+        return np.any([(term.visible > 0).any(axis=1) for term in self.terms], axis=0)
 
     def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
         """Each term's residuals, Jacobians and weights one after the other (PhotometricTerm.residuals), from one
         sampling of the planes in every camera that one of them uses."""
-        cameras = np.any([(term.visible > 0).any(axis=1) for term in self.terms], axis=0)
-        grey = self.terms[0]._grey(world_samples, J_world is not None, cameras)
+        grey = self.terms[0]._grey(world_samples, J_world is not None, self._cameras())
         parts = [term.residuals(world_samples, J_world, grey) for term in self.terms]
         J = None if J_world is None else np.concatenate([part[1] for part in parts])
         return np.concatenate([part[0] for part in parts]), J, np.concatenate([part[2] for part in parts])
