@@ -23,8 +23,12 @@ import time
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from pipeline.context import Progress
 
 N_POINTS = 68
 # the outer eye corners: the inter-ocular normaliser of nme_io (300-W's convention)
@@ -243,7 +247,8 @@ def _mean_nme(model, images: list[np.ndarray], boxes: np.ndarray, points: np.nda
 
 
 def _training_job(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarray, options: dict, seed: int,
-                  upscale: int, test: tuple[list[np.ndarray], np.ndarray, np.ndarray] | None, score: bool):
+                  upscale: int, test: tuple[list[np.ndarray], np.ndarray, np.ndarray] | None,
+                  score: bool) -> tuple[object, dict | None]:
     """One training (in a worker process or here): the model and, with `score`, its nme_io on its own faces and on
     `test` (images, boxes, points) where given."""
     model = _train(images, boxes, points, options, seed, upscale)
@@ -257,14 +262,15 @@ def _training_job(images: list[np.ndarray], boxes: np.ndarray, points: np.ndarra
 
 def train_actor_predictor(images: list[np.ndarray], points: np.ndarray, heldout: np.ndarray, options: dict,
                           convention: BoxConvention, seed: int = 0, workers: int = 2, upscale: int = UPSCALE,
-                          curve_fractions: tuple[float, ...] = (0.25, 0.5, 1.0), progress=None) -> TrainingResult:
+                          curve_fractions: tuple[float, ...] = (0.25, 0.5, 1.0),
+                          progress: Progress | None = None) -> TrainingResult:
     """Train on the annotated faces not held out; measure on both; retrain the final model on all.
 
     images: one RGB image per face; points (N, 68, 2); heldout (N,) bool. The learning curve trains on
     growing subsets of the training faces, so a reviewer sees whether more annotation would pay. The trainings
     are independent: `workers` of them run at a time, each in its own process on one dlib thread (on the demo one
     thread trained in 64 s what dlib's two took 86 s for, and two side by side took 85 s; a thread count changes the
-    model's last bits, the worker count does not). progress: a pipeline.context.Progress (start, advance) or None.
+    model's last bits, the worker count does not). progress: advanced as each training ends.
     """
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
