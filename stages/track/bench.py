@@ -1,8 +1,8 @@
 """Track benchmarks on a synthetic preset (FACESTUDIO_BENCH_PRESET, default demo): frames per second of the
-solve on 2 cores for landmarks-only and the full objective (E_img as the defaults set it, `full`, and with each other
-image_reference, `full-<reference>`, its neutral registration inside the time as in a chunk of the stage), against
-the camera count (6, 12 and 32: the studio preset's). The 32-camera case cycles the preset's cameras, so the cost of 32 views is
-measured on real frames. FACESTUDIO_BENCH_STORE reuses a store that has the preset's stages up to
+solve on 2 cores for landmarks-only and the full objective (E_img as the defaults set it, `full`, and with each
+other image_reference, `full-<reference>`, its neutral registration inside the time as in a chunk of the stage),
+against the camera count (6, 12 and 32: the studio preset's). The 32-camera case cycles the preset's cameras, so
+the cost of 32 views is measured on real frames. FACESTUDIO_BENCH_STORE reuses a store that has the preset's stages up to
 facemodel and landmarks (default: a fresh temporary one).
 
 Knobs for a smoke test (environment): FACESTUDIO_BENCH_CAMERAS, the camera counts, a comma list (default
@@ -74,20 +74,22 @@ def track_benchmarks() -> list[Result]:
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
                 cameras = [all_cameras[i] for i in pick]
-                # the full objective as the defaults set it, then with the other image references
-                others = [r for r in ("views", "neutral", "both") if r != p.image_reference]
-                for objective in ["landmarks", "full", *(f"full-{r}" for r in others)]:
+                # objective -> its image_reference (None: landmarks only): the full objective as the defaults set
+                # it, then with the other references
+                objectives = {"landmarks": None, "full": p.image_reference}
+                objectives.update({f"full-{r}": r for r in ("views", "neutral", "both") if r != p.image_reference})
+                for objective, reference in objectives.items():
                     image = None
                     t0 = time.perf_counter()
-                    if objective != "landmarks":
-                        q = p.model_copy(update={"image_reference": objective[5:] or p.image_reference})
-                        image = ImageTerm.from_params([[g[i] for i in pick] for g in gray], model.welded_faces, samples, q)
-                        if q.image_reference != "views":  # as each chunk of the stage does, inside the time
-                            n = q.neutral_frame
+                    if reference is not None:
+                        image = ImageTerm.from_params([[g[i] for i in pick] for g in gray], model.welded_faces, samples,
+                                                      p.model_copy(update={"image_reference": reference}))
+                        if reference != "views":  # as each chunk of the stage does, inside the time
+                            n = p.neutral_frame
                             _, image.neutral = register_neutral(
                                 cameras, model.x0, model.basis, spread, model.landmarks, lm.points[n][pick],
                                 lm.confidence[n][pick], lm.points3d[n], [neutral_gray[i] for i in pick], image,
-                                q.gamma, q.huber_px, q.iterations, q.tolerance)
+                                p.gamma, p.huber_px, p.iterations, p.tolerance)
                     track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames][:, pick],
                                          lm.confidence[frames][:, pick], lm.points3d[frames], p.gamma, p.huber_px,
                                          p.iterations, p.tolerance, p.min_landmarks, p.max_gap, image)
@@ -99,7 +101,8 @@ def track_benchmarks() -> list[Result]:
                         scores = score_chunk(truth, folder["capture"] / "rig", take, frames, cameras, model, track)
                         details.update({k: float(np.sqrt(np.nanmean(scores[k] ** 2)))
                                         for k in ("vertex_rmse_mm", "rot_err_deg", "trans_err_mm")})
-                    target = "> 3 with 12 cameras (goal >= 10)" if count == 12 and "-" not in objective else None
+                    default = reference in (None, p.image_reference)  # the issue's targets: landmarks and full
+                    target = "> 3 with 12 cameras (goal >= 10)" if count == 12 and default else None
                     results.append({"name": f"track.fps.{preset}.{objective}.cameras{count}", "value": fps, "unit": "fps",
                                     "target": target, "details": details})
     return results
