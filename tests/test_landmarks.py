@@ -231,26 +231,33 @@ def test_an_upscaled_crop_samples_the_image_where_its_coordinates_say():
             np.testing.assert_allclose(colour, crop, atol=1.5)  # two roundings and cv2's fixed-point weights
 
 
+def _tiny_training_faces(tiny):
+    """The tiny run's annotated faces as the trainer takes them: annotations, RGB images, points, a third held out,
+    and the trainer options the tiny run trains with."""
+    import cv2
+
+    from pipeline.spec import load_dataset
+    from stages.landmark_files import read_annotation_folder
+    from stages.landmark_predictor.model import heldout_split
+    from stages.landmark_predictor.params import PredictorParams
+
+    annotations = read_annotation_folder(tiny.artifact("capture") / "landmarks")
+    images = [np.ascontiguousarray(cv2.imread(str(a.image))[:, :, ::-1]) for a in annotations]
+    points = np.stack([a.points for a in annotations])
+    heldout = heldout_split([f"{a.image.parent.parent.name}/{a.image.parent.name}/{int(a.image.stem)}"
+                             for a in annotations], 0.34, 0)
+    tiny_params = load_dataset(REPO / "datasets" / "tiny.yaml").params["landmark_predictor"]
+    return annotations, images, points, heldout, PredictorParams.model_validate(tiny_params).trainer.model_dump()
+
+
 def test_the_actor_predictor_trained_on_upscaled_faces_places_points_between_pixels(tiny, tmp_path):
     """dlib holds points as whole pixels: trained and run at upscale 1 the points are integers, at 4 they fall on
     quarter pixels, and the held-out annotated faces of the tiny recording come out closer to their clicks."""
     import cv2
 
-    from stages.landmark_files import read_annotation_folder
     from stages.landmark_predictor.ert import BoxConvention, train_actor_predictor
-    from stages.landmark_predictor.model import heldout_split
-    from stages.landmark_predictor.params import PredictorParams
 
-    folder = tiny.artifact("capture") / "landmarks"
-    annotations = read_annotation_folder(folder)
-    images = [np.ascontiguousarray(cv2.imread(str(a.image))[:, :, ::-1]) for a in annotations]
-    points = np.stack([a.points for a in annotations])
-    heldout = heldout_split([f"{a.image.parent.parent.name}/{a.image.parent.name}/{int(a.image.stem)}"
-                             for a in annotations], 0.34, 0)
-    from pipeline.spec import load_dataset
-
-    tiny_params = load_dataset(REPO / "datasets" / "tiny.yaml").params["landmark_predictor"]
-    options = PredictorParams.model_validate(tiny_params).trainer.model_dump()  # what the tiny run trains with
+    annotations, images, points, heldout, options = _tiny_training_faces(tiny)
     result = {up: train_actor_predictor(images, points, heldout, options, BoxConvention(), 0, 2, up, (1.0,))
               for up in (1, 4)}
     print({up: (r.train_nme, r.heldout_nme) for up, r in result.items()})
@@ -292,22 +299,10 @@ def test_the_actor_predictor_trained_on_upscaled_faces_places_points_between_pix
 def test_trainings_side_by_side_give_the_predictor_and_curve_of_trainings_one_after_another(tiny, tmp_path):
     """train_actor_predictor's trainings run in worker processes: with two workers, the final model (byte for byte),
     the learning curve and the figures are those of one worker, and the progress counts every training once."""
-    import cv2
-
     from pipeline.context import Progress
-    from pipeline.spec import load_dataset
-    from stages.landmark_files import read_annotation_folder
     from stages.landmark_predictor.ert import BoxConvention, train_actor_predictor
-    from stages.landmark_predictor.model import heldout_split
-    from stages.landmark_predictor.params import PredictorParams
 
-    annotations = read_annotation_folder(tiny.artifact("capture") / "landmarks")
-    images = [np.ascontiguousarray(cv2.imread(str(a.image))[:, :, ::-1]) for a in annotations]
-    points = np.stack([a.points for a in annotations])
-    heldout = heldout_split([f"{a.image.parent.parent.name}/{a.image.parent.name}/{int(a.image.stem)}"
-                             for a in annotations], 0.34, 0)
-    options = PredictorParams.model_validate(
-        load_dataset(REPO / "datasets" / "tiny.yaml").params["landmark_predictor"]).trainer.model_dump()
+    _, images, points, heldout, options = _tiny_training_faces(tiny)
     seen = {}
     results = {}
     for workers in (1, 2):
