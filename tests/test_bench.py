@@ -153,11 +153,12 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     stage = details["landmarks.stage_ms_per_camera_frame.tiny.workers2"]
     assert stage["camera_frames"] == landmarks_metrics["camera_frames"], (stage, landmarks_metrics)
     # track: the full objective (landmarks + E_img) costs more per frame than landmarks alone, at each camera count,
-    # and with both image references (two terms over the same samples) more than with the cameras against each other.
+    # with every image reference (how the references compare is the bench's figure: 4 frames beside the other
+    # tests' work are too few to order them).
     objectives = ("landmarks", "full", "full-neutral", "full-both")  # full: the defaults' image_reference, views
     for cameras in (6, 12):
         lm, full, neutral, both = (value[f"track.fps.tiny.{o}.cameras{cameras}"] for o in objectives)
-        assert lm > full > both > 0 and lm > neutral > 0, (cameras, lm, full, neutral, both)
+        assert lm > full > 0 and lm > neutral > 0 and lm > both > 0, (cameras, lm, full, neutral, both)
     assert {n for n in names if n.startswith("track.")} == {f"track.fps.tiny.{o}.cameras{c}" for o in objectives
                                                             for c in (6, 12)}
     # texture_expansion: the knob's sizes; ten frames need more memory than one; ours no worse than GCO's.
