@@ -152,13 +152,16 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     # landmarks: the one stage run (2 workers) over every camera-frame of tiny.
     stage = details["landmarks.stage_ms_per_camera_frame.tiny.workers2"]
     assert stage["camera_frames"] == landmarks_metrics["camera_frames"], (stage, landmarks_metrics)
-    # track: the full objective (landmarks + E_img) costs more per frame than landmarks alone, at each camera count,
-    # with every image reference (how the references compare is the bench's figure: 4 frames beside the other
-    # tests' work are too few to order them).
+    # track: every objective tracked the bench's frames at each camera count, and E_img (each image reference) moved
+    # the weights off landmarks alone's. How fast each runs is the bench's figure: on 4 tiny frames beside the other
+    # tests' work even landmarks alone came out slower than E_img in CI.
     objectives = ("landmarks", "full", "full-neutral", "full-both")  # full: the defaults' image_reference, views
     for cameras in (6, 12):
-        lm, full, neutral, both = (value[f"track.fps.tiny.{o}.cameras{cameras}"] for o in objectives)
-        assert lm > full > 0 and lm > neutral > 0 and lm > both > 0, (cameras, lm, full, neutral, both)
+        for objective in objectives:
+            result = details[f"track.fps.tiny.{objective}.cameras{cameras}"]
+            assert value[f"track.fps.tiny.{objective}.cameras{cameras}"] > 0 and result["frames"] == 4, result
+            if objective != "landmarks":
+                assert result["b_change_spreads"] > 1e-3, (cameras, objective, result)
     assert {n for n in names if n.startswith("track.")} == {f"track.fps.tiny.{o}.cameras{c}" for o in objectives
                                                             for c in (6, 12)}
     # texture_expansion: the knob's sizes; ten frames need more memory than one; ours no worse than GCO's.

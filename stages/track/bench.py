@@ -78,6 +78,7 @@ def track_benchmarks() -> list[Result]:
                 # it, then with the other references
                 objectives = {"landmarks": None, "full": p.image_reference}
                 objectives.update({f"full-{r}": r for r in ("views", "neutral", "both") if r != p.image_reference})
+                landmarks_b = None
                 for objective, reference in objectives.items():
                     image = None
                     t0 = time.perf_counter()
@@ -97,6 +98,10 @@ def track_benchmarks() -> list[Result]:
                     details = {"frames": len(frames), "take": take,
                                "cameras": f"{count}" + (f" (the preset's {len(all_cameras)}, cycled)"
                                                         if count > len(all_cameras) else "")}
+                    if reference is None:
+                        landmarks_b = track.b
+                    else:  # what E_img moved: the weights against landmarks alone's, in spreads
+                        details["b_change_spreads"] = float(np.sqrt(np.nanmean(((track.b - landmarks_b) / spread) ** 2)))
                     if truth is not None and count <= len(all_cameras):
                         scores = score_chunk(truth, folder["capture"] / "rig", take, frames, cameras, model, track)
                         details.update({k: float(np.sqrt(np.nanmean(scores[k] ** 2)))
