@@ -141,17 +141,37 @@ def test_photometric_jacobian_matches_finite_differences(model, reference):
         term.neutral = NeutralReference({4.0: term._grey(elsewhere[samples], False)[0][..., 0]}, term.visible.copy(),
                                         vertex_normals(elsewhere, term.faces)[samples])
     term.set_reference(posed_mesh(x0, basis, pose, b))
-    r, J, _ = term.residuals(world, J_world)
+    r, G, _ = term.residuals(world, True)
+    J = np.einsum("kpi,pid->kpd", G, J_world).reshape(-1, J_world.shape[-1])  # the chain rule fit_frame applies
     eps = 1e-6
     for k in (0, 2, 4, 6, 12, 20):
         step = np.zeros(21)
         step[k] = eps
-        hi = term.residuals(posed_mesh(x0, basis, perturbed(pose, step), b + step[6:], samples), None)[0]
-        lo = term.residuals(posed_mesh(x0, basis, perturbed(pose, -step), b - step[6:], samples), None)[0]
-        numeric = (hi - lo)[:, 0] / (2 * eps)
+        hi = term.residuals(posed_mesh(x0, basis, perturbed(pose, step), b + step[6:], samples), False)[0]
+        lo = term.residuals(posed_mesh(x0, basis, perturbed(pose, -step), b - step[6:], samples), False)[0]
+        numeric = (hi - lo).ravel() / (2 * eps)
         # the Jacobian uses the Sobel gradient of the blurred image, the residual its bilinear interpolant:
         # on a smooth image they agree to a few per cent (a wrong chain rule or scale would be off by far more)
-        assert np.median(np.abs(numeric - J[:, 0, k])) < 0.05 * np.median(np.abs(J[:, 0, k])), k
+        assert np.median(np.abs(numeric - J[:, k])) < 0.05 * np.median(np.abs(J[:, k])), k
+
+
+def test_sample_normal_equations_equal_the_dense_product():
+    """E_img's normal equations summed per sample point first (3 x 3 blocks) equal J^T W J and J^T W r of the full
+    Jacobian, G times the point's J_world; unused residuals (weight 0, NaN where a point did not project) count
+    for nothing."""
+    from stages.track.solve import _normal_equations, _sample_normal_equations
+
+    rng = np.random.default_rng(11)
+    K, P, D = 7, 40, 21
+    r, G, J_world = rng.normal(size=(K, P)), rng.normal(size=(K, P, 3)), rng.normal(size=(P, 3, D))
+    w = rng.uniform(0, 2, (K, P)) * (rng.uniform(size=(K, P)) > 0.3)
+    r[w == 0], G[w == 0] = np.nan, np.nan
+    J = np.einsum("kpi,pid->kpd", G, J_world).reshape(-1, 1, D)
+    H_dense, g_dense = _normal_equations(r.reshape(-1, 1), J, w.ravel())
+    H, g = _sample_normal_equations(r, G, w, J_world)
+    np.testing.assert_allclose(H, H_dense, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(g, g_dense, rtol=1e-10, atol=1e-9)
+    assert np.abs(H).max() > 1 and np.isfinite(H).all()
 
 
 def test_summed_terms_sample_one_set_of_planes_as_each_term_alone_would(model):
@@ -187,7 +207,7 @@ def test_summed_terms_sample_one_set_of_planes_as_each_term_alone_would(model):
             term.set_visibility(world, faces, (seen, pixels))
         return views, neutral
 
-    moved = posed_mesh(x0, basis, pose, b + 0.3 * spread, samples, jacobian=True)
+    moved = posed_mesh(x0, basis, pose, b + 0.3 * spread, samples), True
     alone = []
     for term in terms():
         term.set_blur(1.5)
@@ -200,12 +220,12 @@ def test_summed_terms_sample_one_set_of_planes_as_each_term_alone_would(model):
     own = terms()[0]
     own.set_blur(1.5)
     assert summed.terms[0].regions[3] != own.regions[3]  # in the last camera the union holds more than views' own
-    r, J, w = summed.residuals(*moved)
+    r, G, w = summed.residuals(*moved)
     assert np.array_equal(w, np.concatenate([part[2] for part in alone]))
     used = w > 0
     assert 0.3 < used.mean() < 0.9  # the two terms see different observations
     np.testing.assert_array_equal(r[used], np.concatenate([part[0] for part in alone])[used])
-    np.testing.assert_array_equal(J[used], np.concatenate([part[1] for part in alone])[used])
+    np.testing.assert_array_equal(G[used], np.concatenate([part[1] for part in alone])[used])
 
 
 def test_shading_ratio_recovers_the_gains_and_the_light_of_turned_normals():
@@ -420,7 +440,7 @@ def test_photometric_planes_over_the_seen_samples_give_the_whole_images_residual
     samples = np.arange(0, len(x0), 7)
     images = [_smooth_image(rng) for _ in cameras]
     pose, b = np.zeros(6), spread * rng.normal(size=15)
-    world, J_world = posed_mesh(x0, basis, pose, b, samples, jacobian=True)
+    world = posed_mesh(x0, basis, pose, b, samples)
     results = []
     for crop in (True, False):
         term = PhotometricTerm(cameras, images, samples, 1.0, 0.02, 2.0)
@@ -429,7 +449,7 @@ def test_photometric_planes_over_the_seen_samples_give_the_whole_images_residual
             term.seen_boxes = []
         term.set_blur(1.5)
         term.set_reference(posed_mesh(x0, basis, pose, b))
-        results.append(term.residuals(world, J_world))
+        results.append(term.residuals(world, True))
         if crop:
             area = sum((x1 - x0_) * (y1 - y0) for x0_, y0, x1, y1 in filter(None, term.regions))
             assert area < 0.6 * sum(g.size for g in images)  # the crop is what saves the time

@@ -238,20 +238,20 @@ class PhotometricTerm:
             values[blur] = np.nan_to_num(self._grey(world[self.samples], False)[0][..., 0])  # NaN: not projected
         return NeutralReference(values, self.visible, vertex_normals(world, self.faces)[self.samples])
 
-    def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None,
+    def residuals(self, world_samples: np.ndarray, jacobian: bool,
                   grey: tuple[np.ndarray, np.ndarray | None] | None = None):
-        """(r (C*P, 1), J (C*P, 1, D) or None, w (C*P,)): residuals in units of sigma, and each one's weight.
-        grey: `_grey` of these samples where another term over the same planes has sampled them."""
-        values, J_px = grey if grey is not None else self._grey(world_samples, J_world is not None)
+        """(r (C, P), G (C, P, 3) or None, w (C, P)): residuals in units of sigma, each one's derivative with respect
+        to its sample's world point (the Jacobian with respect to the params is G times the sample's posed_mesh
+        Jacobian: solve._sample_normal_equations forms the normal equations in that order, without the C-fold
+        product), and each one's weight. grey: `_grey` of these samples where another term over the same planes has
+        sampled them."""
+        values, J_px = grey if grey is not None else self._grey(world_samples, jacobian)
         r = (values[..., 0] / self.gain[:, None] - self.target) / self.sigma
-        w = self.weight * self.visible
-        J = None
-        if J_world is not None:
+        G = None
+        if jacobian:
             grad = values[..., 1:] / (self.gain[:, None, None] * self.sigma)  # (C, P, 2)
-            grad_world = (grad[:, :, None, :] @ J_px)[:, :, 0, :]  # (C, P, 3): d(residual)/d(world point)
-            J = (grad_world[:, :, None, :] @ J_world[None])  # (C, P, 1, D)
-            J = J.reshape(-1, 1, J.shape[-1])
-        return r.reshape(-1, 1), J, w.ravel()
+            G = (grad[:, :, None, :] @ J_px)[:, :, 0, :]  # (C, P, 3): d(residual)/d(world point)
+        return r, G, self.weight * self.visible
 
 
 def _union_box(boxes: tuple[tuple[int, int, int, int] | None, ...]) -> tuple[int, int, int, int] | None:
@@ -296,10 +296,10 @@ class SummedTerms:
         """(C,) bool: the cameras in which one of the terms sees a sample."""
         return np.any([(term.visible > 0).any(axis=1) for term in self.terms], axis=0)
 
-    def residuals(self, world_samples: np.ndarray, J_world: np.ndarray | None):
-        """Each term's residuals, Jacobians and weights one after the other (PhotometricTerm.residuals), from one
-        sampling of the planes in every camera that one of them uses."""
-        grey = self.terms[0]._grey(world_samples, J_world is not None, self._cameras())
-        parts = [term.residuals(world_samples, J_world, grey) for term in self.terms]
-        J = None if J_world is None else np.concatenate([part[1] for part in parts])
-        return np.concatenate([part[0] for part in parts]), J, np.concatenate([part[2] for part in parts])
+    def residuals(self, world_samples: np.ndarray, jacobian: bool):
+        """Each term's residuals, derivatives and weights stacked camera-wise, (T * C, P) and (T * C, P, 3)
+        (PhotometricTerm.residuals), from one sampling of the planes in every camera that one of them uses."""
+        grey = self.terms[0]._grey(world_samples, jacobian, self._cameras())
+        parts = [term.residuals(world_samples, jacobian, grey) for term in self.terms]
+        G = np.concatenate([part[1] for part in parts]) if jacobian else None
+        return np.concatenate([part[0] for part in parts]), G, np.concatenate([part[2] for part in parts])

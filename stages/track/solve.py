@@ -90,6 +90,20 @@ def _normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray) -> tuple[np.n
     return (Jf * wf[:, None]).T @ Jf, Jf.T @ (wf * r[used].ravel())
 
 
+def _sample_normal_equations(r: np.ndarray, G: np.ndarray, w: np.ndarray,
+                             J_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """J^T W J and J^T W r of scalar residuals r (K, P) on P points, weights w (K, P), whose Jacobians are the
+    derivatives G (K, P, 3) with respect to their point times the point's J_world (P, 3, D): the K residuals of a
+    point summed into its 3 x 3 block first, so that the D x D products are per point, not per residual."""
+    used = w > 0
+    w, r = np.where(used, w, 0.0), np.where(used, r, 0.0)  # not projected: NaN, weight 0
+    G = np.where(used[..., None], G, 0.0)
+    M = np.einsum("kpi,kpj->pij", w[..., None] * G, G)  # (P, 3, 3)
+    v = np.einsum("kp,kpi->pi", w * r, G)  # (P, 3)
+    J = J_world.reshape(-1, J_world.shape[-1])  # (P * 3, D)
+    return J.T @ (M @ J_world).reshape(J.shape), J.T @ v.ravel()
+
+
 def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
               points: np.ndarray, confidence: np.ndarray, pose6: np.ndarray, b: np.ndarray, gamma: float = 1.0,
               huber_px: float = 3.0, iterations: int = 20, tolerance: float = 1e-7,
@@ -112,10 +126,10 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
         H, g = _normal_equations(r, J, w_irls)
         if photometric is not None:
             world, J_world = posed_mesh(x0, basis, pose6_, b_, photometric.samples, jacobian=True)
-            r_img, J_img, w_img = photometric.residuals(world, J_world)
-            cost_img, w_img = _robust(r_img, w_img, photometric.huber)
+            r_img, G_img, w_img = photometric.residuals(world, True)
+            cost_img, w_img = _robust(r_img.reshape(-1, 1), w_img.ravel(), photometric.huber)
             cost += cost_img
-            H_img, g_img = _normal_equations(r_img, J_img, w_img)
+            H_img, g_img = _sample_normal_equations(r_img, G_img, w_img.reshape(r_img.shape), J_world)
             H, g = H + H_img, g + g_img
         cost += float((prior[6:] * b_**2).sum())
         H[np.diag_indices_from(H)] += prior
