@@ -318,19 +318,19 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
     from stages.ground_truth import ground_truth
     from stages.landmarks.artifact import LandmarksArtifact
     from stages.track.artifact import TrackArtifact
+    from stages.track.params import TrackParams
     from stages.track.scoring import score_chunk
-    from stages.track.solve import track_frames
+    from stages.track.solve import Tracker
 
     capture = tiny.artifact("capture")
     session = Session.load(capture)
     cameras = read_cameras_json(tiny.artifact("calibrate") / "cameras.json", session.cameras)
     model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
-    spread = model.spread
     take, frames = "speech01", np.arange(16, 32)
     lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
     gt = ground_truth(capture)
-    landmarks_only = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames],
-                                  lm.confidence[frames], lm.points3d[frames], 1.0, 3.0, 20, 1e-7, 20, 3)
+    landmarks_only = Tracker.from_params(cameras, model, TrackParams()).track(lm.points[frames], lm.confidence[frames],
+                                                                              lm.points3d[frames])
     full = TrackArtifact.load(tiny.artifact("track")).take(take)
     errors = {}
     for name, track in (("landmarks", landmarks_only), ("full", full.slice(frames))):
@@ -356,7 +356,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     from stages.track.params import TrackParams
     from stages.track.photometric import model_samples
     from stages.track.scoring import score_chunk
-    from stages.track.solve import ImageTerm, register_neutral, track_frames
+    from stages.track.solve import ImageTerm, Tracker
 
     capture = tiny.artifact("capture")
     session = Session.load(capture)
@@ -369,20 +369,18 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     gray = [[_grey_frame(capture, take, c, f) for c in session.cameras] for f in frames]
     image = ImageTerm.from_params(gray, model.welded_faces, samples, p)
     n = p.neutral_frame
-    neutral_track, image.neutral = register_neutral(
-        cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[n], lm.confidence[n], lm.points3d[n],
-        [_grey_frame(capture, take, c, n) for c in session.cameras], image, p.gamma, p.huber_px, p.iterations,
-        p.tolerance)
+    tracker = Tracker.from_params(cameras, model, p)
+    neutral_track, image.neutral = tracker.register_neutral(
+        lm.points[n], lm.confidence[n], lm.points3d[n], [_grey_frame(capture, take, c, n) for c in session.cameras], image)
     assert neutral_track.converged[0] and image.neutral.seen.shape == (len(cameras), len(samples))
     views_per_sample = (image.neutral.seen > 0).sum(axis=0)
     assert (views_per_sample != 1).all() and views_per_sample.max() >= 3  # a reference needs two views at the frame
-    args = (cameras, model.x0, model.basis, model.spread, model.landmarks, lm.points[frames], lm.confidence[frames],
-            lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap)
+    args = (lm.points[frames], lm.confidence[frames], lm.points3d[frames])
     gt = ground_truth(capture)
     errors = {}
     views = TrackArtifact.load(tiny.artifact("track")).take(take).slice(frames)  # the stage's default, views
-    both = track_frames(*args, replace(image, with_views=True))  # image_reference: both
-    for name, track in (("landmarks", track_frames(*args)), ("neutral", track_frames(*args, image)), ("views", views),
+    both = tracker.track(*args, replace(image, with_views=True))  # image_reference: both
+    for name, track in (("landmarks", tracker.track(*args)), ("neutral", tracker.track(*args, image)), ("views", views),
                         ("both", both)):
         scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))

@@ -37,14 +37,14 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from .params import TrackParams
     from .photometric import model_samples
     from .scoring import score_chunk
-    from .solve import ImageTerm, register_neutral, track_frames, triangulated_landmarks
+    from .solve import ImageTerm, Tracker, triangulated_landmarks
 
     p = TrackParams.model_validate(ctx.params)
     capture = ctx.inputs["capture"]
     session = Session.load(capture.path)
     cameras = read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"), session.cameras)
     model = FaceModel.load(ctx.inputs["facemodel"].file("model.npz"))
-    spread = model.spread
+    tracker = Tracker.from_params(cameras, model, p)
     take = chunk[0].group
     frames = np.array([int(i.id.rsplit("/", 1)[1]) for i in chunk])
     lm = LandmarksArtifact.load(ctx.inputs["landmarks"].path).take(take)
@@ -64,12 +64,9 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
                                 f"min_landmarks ({p.min_landmarks}); set track.neutral_frame to a frame whose face was "
                                 "found, or image_reference: views")
             neutral_gray = [_grey_frame(capture.path, take, cam, n) for cam in session.cameras]
-            _, image.neutral = register_neutral(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[n],
-                                                lm.confidence[n], lm.points3d[n], neutral_gray, image, p.gamma,
-                                                p.huber_px, p.iterations, p.tolerance)
-    track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames], lm.confidence[frames],
-                         lm.points3d[frames], p.gamma, p.huber_px, p.iterations, p.tolerance, p.min_landmarks, p.max_gap,
-                         image)
+            _, image.neutral = tracker.register_neutral(lm.points[n], lm.confidence[n], lm.points3d[n], neutral_gray,
+                                                        image)
+    track = tracker.track(lm.points[frames], lm.confidence[frames], lm.points3d[frames], image)
     ctx.metrics.update({"seconds": time.perf_counter() - started, "frames": len(frames)})
     arrays = {"frames": frames}
     gt = ground_truth(capture.path)

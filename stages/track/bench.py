@@ -46,7 +46,7 @@ def track_benchmarks() -> list[Result]:
     from .params import TrackParams
     from .photometric import model_samples
     from .scoring import score_chunk
-    from .solve import ImageTerm, register_neutral, track_frames
+    from .solve import ImageTerm, Tracker
 
     preset = os.environ.get("FACESTUDIO_BENCH_PRESET", "demo")
     dataset = load_dataset(REPO / "datasets" / f"{preset}.yaml")
@@ -74,6 +74,7 @@ def track_benchmarks() -> list[Result]:
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
                 cameras = [all_cameras[i] for i in pick]
+                tracker = Tracker.from_params(cameras, model, p)
                 # objective -> its image_reference (None: landmarks only): the full objective as the defaults set
                 # it, then with the other references
                 objectives = {"landmarks": None, "full": p.image_reference}
@@ -87,13 +88,11 @@ def track_benchmarks() -> list[Result]:
                                                       p.model_copy(update={"image_reference": reference}))
                         if reference != "views":  # as each chunk of the stage does, inside the time
                             n = p.neutral_frame
-                            _, image.neutral = register_neutral(
-                                cameras, model.x0, model.basis, spread, model.landmarks, lm.points[n][pick],
-                                lm.confidence[n][pick], lm.points3d[n], [neutral_gray[i] for i in pick], image,
-                                p.gamma, p.huber_px, p.iterations, p.tolerance)
-                    track = track_frames(cameras, model.x0, model.basis, spread, model.landmarks, lm.points[frames][:, pick],
-                                         lm.confidence[frames][:, pick], lm.points3d[frames], p.gamma, p.huber_px,
-                                         p.iterations, p.tolerance, p.min_landmarks, p.max_gap, image)
+                            _, image.neutral = tracker.register_neutral(lm.points[n][pick], lm.confidence[n][pick],
+                                                                        lm.points3d[n], [neutral_gray[i] for i in pick],
+                                                                        image)
+                    track = tracker.track(lm.points[frames][:, pick], lm.confidence[frames][:, pick], lm.points3d[frames],
+                                          image)
                     fps = len(frames) / (time.perf_counter() - t0)
                     details = {"frames": len(frames), "take": take,
                                "cameras": f"{count}" + (f" (the preset's {len(all_cameras)}, cycled)"

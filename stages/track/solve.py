@@ -24,6 +24,8 @@ from stages.facemodel.posing import perturbed, posed_mesh
 from .photometric import NeutralReference, PhotometricTerm, SummedTerms
 
 if TYPE_CHECKING:
+    from stages.facemodel.model import FaceModel
+
     from .artifact import TakeTrack
     from .params import TrackParams
 
@@ -40,7 +42,7 @@ class FrameFit:
 
 def triangulated_landmarks(points3d: np.ndarray) -> int:
     """How many of a frame's landmarks (68, 3) the landmarks stage triangulated: with fewer than min_landmarks the
-    frame is untracked (track_frames), and a neutral frame unusable."""
+    frame is untracked (Tracker.track), and a neutral frame unusable."""
     return int(np.isfinite(points3d).all(axis=1).sum())
 
 
@@ -225,54 +227,71 @@ class ImageTerm:
                             term])
 
 
-def register_neutral(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray,
-                     landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, points3d: np.ndarray,
-                     gray: list[np.ndarray | None], image: ImageTerm, gamma: float, huber_px: float, iterations: int,
-                     tolerance: float) -> tuple[TakeTrack, NeutralReference]:
-    """The neutral frame's registration (points (C, 68, 2), confidence (C, 68), points3d (68, 3), its grey
-    images): a one-frame run of track_frames with multi-view consistency, and its grey levels of the samples per
-    camera."""
-    views = replace(image, gray=[gray], neutral=None)
-    track = track_frames(cameras, x0, basis, spread, landmarks, points[None], confidence[None], points3d[None], gamma,
-                         huber_px, iterations, tolerance, 1, 0, views)
-    world = posed_mesh(x0, basis, track.pose[0], track.b[0])
-    term = views.frame(cameras, 0)
-    term.set_visibility(world, image.faces)
-    return track, term.neutral_reference(world, image.blurs_px)
+@dataclass(frozen=True)
+class Tracker:
+    """A recording's tracking problem: its calibrated cameras, the face model's arrays the fit reads, and the
+    solver's settings (TrackParams), so that a run of frames and a neutral registration take their data alone."""
 
+    cameras: list[Camera]
+    x0: np.ndarray  # (N, 3) the model's mean shape
+    basis: np.ndarray  # (K, N, 3)
+    spread: np.ndarray  # (K,) each component's standard deviation over the face rig's targets (the prior's scale)
+    landmarks: np.ndarray  # (68,) vertex ids
+    gamma: float
+    huber_px: float
+    iterations: int
+    tolerance: float
+    min_landmarks: int
+    max_gap: int
 
-def track_frames(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: np.ndarray, landmarks: np.ndarray,
-                 points: np.ndarray, confidence: np.ndarray, points3d: np.ndarray, gamma: float, huber_px: float,
-                 iterations: int, tolerance: float, min_landmarks: int, max_gap: int, image: ImageTerm | None = None):
-    """A run of frames: points (T, C, 68, 2), confidence (T, C, 68), points3d (T, 68, 3) from the landmarks
-    stage; with `image`, each frame's landmark fit is refined with E_img. Frames with fewer than
-    min_landmarks triangulated points are untracked; gaps of at most max_gap such frames between tracked
-    ones are interpolated (and flagged). Returns a TakeTrack."""
-    from .artifact import TakeTrack
+    @classmethod
+    def from_params(cls, cameras: list[Camera], model: FaceModel, p: TrackParams) -> Tracker:
+        return cls(cameras, model.x0, model.basis, model.spread, model.landmarks, p.gamma, p.huber_px, p.iterations,
+                   p.tolerance, p.min_landmarks, p.max_gap)
 
-    T, C, K = len(points), len(cameras), len(spread)
-    out = TakeTrack(np.full((T, 6), np.nan), np.full((T, K), np.nan), np.full(T, np.nan), np.full((T, C), np.nan),
-                    np.zeros(T, np.int16), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool))
-    pose, b = None, np.zeros(K)
-    for t in range(T):
-        if triangulated_landmarks(points3d[t]) < min_landmarks:
-            pose = None  # lost: the next tracked frame registers afresh
-            continue
-        if pose is None:
-            pose = rigid_start(x0[landmarks], points3d[t])
-            pose = fit_frame(cameras, x0, basis, spread, landmarks, points[t], confidence[t], pose, b, gamma, huber_px,
-                             iterations, tolerance, rigid_only=True).pose6
-        fit = fit_frame(cameras, x0, basis, spread, landmarks, points[t], confidence[t], pose, b, gamma, huber_px,
-                        iterations, tolerance)
-        if image is not None:
-            fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points[t], confidence[t], fit,
-                                     image.frame(cameras, t), gamma, huber_px, iterations, image.tolerance,
-                                     image.blurs_px, image.rounds, image.min_noise_px)
-        pose, b = fit.pose6, fit.b
-        out.pose[t], out.b[t], out.rmse_px[t], out.residual_px[t] = fit.pose6, fit.b, fit.rmse_px, fit.residual_px
-        out.iterations[t], out.converged[t], out.tracked[t] = fit.iterations, fit.converged, True
-    _bridge(out, max_gap)
-    return out
+    def track(self, points: np.ndarray, confidence: np.ndarray, points3d: np.ndarray,
+              image: ImageTerm | None = None) -> TakeTrack:
+        """A run of frames: points (T, C, 68, 2), confidence (T, C, 68), points3d (T, 68, 3) from the landmarks
+        stage; with `image`, each frame's landmark fit is refined with E_img. Frames with fewer than
+        min_landmarks triangulated points are untracked; gaps of at most max_gap such frames between tracked
+        ones are interpolated (and flagged)."""
+        from .artifact import TakeTrack
+
+        T, C, K = len(points), len(self.cameras), len(self.spread)
+        out = TakeTrack(np.full((T, 6), np.nan), np.full((T, K), np.nan), np.full(T, np.nan), np.full((T, C), np.nan),
+                        np.zeros(T, np.int16), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool))
+        model = (self.cameras, self.x0, self.basis, self.spread, self.landmarks)
+        solver = (self.gamma, self.huber_px, self.iterations)
+        pose, b = None, np.zeros(K)
+        for t in range(T):
+            if triangulated_landmarks(points3d[t]) < self.min_landmarks:
+                pose = None  # lost: the next tracked frame registers afresh
+                continue
+            if pose is None:
+                pose = rigid_start(self.x0[self.landmarks], points3d[t])
+                pose = fit_frame(*model, points[t], confidence[t], pose, b, *solver, self.tolerance,
+                                 rigid_only=True).pose6
+            fit = fit_frame(*model, points[t], confidence[t], pose, b, *solver, self.tolerance)
+            if image is not None:
+                fit = refine_photometric(*model[:4], image.faces, self.landmarks, points[t], confidence[t], fit,
+                                         image.frame(self.cameras, t), *solver, image.tolerance, image.blurs_px,
+                                         image.rounds, image.min_noise_px)
+            pose, b = fit.pose6, fit.b
+            out.pose[t], out.b[t], out.rmse_px[t], out.residual_px[t] = fit.pose6, fit.b, fit.rmse_px, fit.residual_px
+            out.iterations[t], out.converged[t], out.tracked[t] = fit.iterations, fit.converged, True
+        _bridge(out, self.max_gap)
+        return out
+
+    def register_neutral(self, points: np.ndarray, confidence: np.ndarray, points3d: np.ndarray,
+                         gray: list[np.ndarray | None], image: ImageTerm) -> tuple[TakeTrack, NeutralReference]:
+        """The neutral frame's registration (points (C, 68, 2), confidence (C, 68), points3d (68, 3), its grey
+        images): a one-frame run with multi-view consistency, and its grey levels of the samples per camera."""
+        views = replace(image, gray=[gray], neutral=None)
+        track = replace(self, min_landmarks=1, max_gap=0).track(points[None], confidence[None], points3d[None], views)
+        world = posed_mesh(self.x0, self.basis, track.pose[0], track.b[0])
+        term = views.frame(self.cameras, 0)
+        term.set_visibility(world, image.faces)
+        return track, term.neutral_reference(world, image.blurs_px)
 
 
 def _bridge(track, max_gap: int) -> None:
