@@ -159,9 +159,10 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     for cameras in (6, 12):
         for objective in objectives:
             result = details[f"track.fps.tiny.{objective}.cameras{cameras}"]
-            assert value[f"track.fps.tiny.{objective}.cameras{cameras}"] > 0 and result["frames"] == 4, result
+            assert result["frames"] == result["tracked"] == 4, result
             if objective != "landmarks":
-                assert result["b_change_spreads"] > 1e-3, (cameras, objective, result)
+                change = result["b_change_spreads"]
+                assert math.isfinite(change) and change > 1e-3, (cameras, objective, result)
     assert {n for n in names if n.startswith("track.")} == {f"track.fps.tiny.{o}.cameras{c}" for o in objectives
                                                             for c in (6, 12)}
     # texture_expansion: the knob's sizes; ten frames need more memory than one; ours no worse than GCO's.

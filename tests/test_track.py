@@ -168,6 +168,7 @@ def test_sample_normal_equations_equal_the_dense_product():
     r[w == 0], G[w == 0] = np.nan, np.nan
     J = np.einsum("kpi,pid->kpd", G, J_world).reshape(-1, 1, D)
     H_dense, g_dense = _normal_equations(r.reshape(-1, 1), J, w.ravel())
+    w[w == 0] = np.where(rng.uniform(size=(w == 0).sum()) < 0.5, np.nan, 0.0)  # _robust's weight of a NaN residual
     H, g = _sample_normal_equations(r, G, w, J_world)
     np.testing.assert_allclose(H, H_dense, rtol=1e-10, atol=1e-9)
     np.testing.assert_allclose(g, g_dense, rtol=1e-10, atol=1e-9)

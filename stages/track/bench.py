@@ -94,7 +94,7 @@ def track_benchmarks() -> list[Result]:
                     track = tracker.track(lm.points[frames][:, pick], lm.confidence[frames][:, pick], lm.points3d[frames],
                                           image)
                     fps = len(frames) / (time.perf_counter() - t0)
-                    details = {"frames": len(frames), "take": take,
+                    details = {"frames": len(frames), "tracked": int(track.tracked.sum()), "take": take,
                                "cameras": f"{count}" + (f" (the preset's {len(all_cameras)}, cycled)"
                                                         if count > len(all_cameras) else "")}
                     if reference is None:

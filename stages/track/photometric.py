@@ -238,8 +238,8 @@ class PhotometricTerm:
             values[blur] = np.nan_to_num(self._grey(world[self.samples], False)[0][..., 0])  # NaN: not projected
         return NeutralReference(values, self.visible, vertex_normals(world, self.faces)[self.samples])
 
-    def residuals(self, world_samples: np.ndarray, jacobian: bool,
-                  grey: tuple[np.ndarray, np.ndarray | None] | None = None):
+    def residuals(self, world_samples: np.ndarray, jacobian: bool, grey: tuple[np.ndarray, np.ndarray | None] | None = None
+                  ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
         """(r (C, P), G (C, P, 3) or None, w (C, P)): residuals in units of sigma, each one's derivative with respect
         to its sample's world point (the Jacobian with respect to the params is G times the sample's posed_mesh
         Jacobian: solve._sample_normal_equations forms the normal equations in that order, without the C-fold
@@ -296,8 +296,8 @@ class SummedTerms:
         """(C,) bool: the cameras in which one of the terms sees a sample."""
         return np.any([(term.visible > 0).any(axis=1) for term in self.terms], axis=0)
 
-    def residuals(self, world_samples: np.ndarray, jacobian: bool):
-        """Each term's residuals, derivatives and weights stacked camera-wise, (T * C, P) and (T * C, P, 3)
+    def residuals(self, world_samples: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+        """Each term's residuals, derivatives and weights stacked camera-wise, (terms * C, P) and (terms * C, P, 3)
         (PhotometricTerm.residuals), from one sampling of the planes in every camera that one of them uses."""
         grey = self.terms[0]._grey(world_samples, jacobian, self._cameras())
         parts = [term.residuals(world_samples, jacobian, grey) for term in self.terms]

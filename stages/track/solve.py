@@ -94,14 +94,15 @@ def _normal_equations(r: np.ndarray, J: np.ndarray, w: np.ndarray) -> tuple[np.n
 
 def _sample_normal_equations(r: np.ndarray, G: np.ndarray, w: np.ndarray,
                              J_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """J^T W J and J^T W r of scalar residuals r (K, P) on P points, weights w (K, P), whose Jacobians are the
-    derivatives G (K, P, 3) with respect to their point times the point's J_world (P, 3, D): the K residuals of a
-    point summed into its 3 x 3 block first, so that the D x D products are per point, not per residual."""
-    used = w > 0
-    w, r = np.where(used, w, 0.0), np.where(used, r, 0.0)  # not projected: NaN, weight 0
+    """J^T W J and J^T W r of scalar residuals r (R, P) on P points, weights w (R, P), whose Jacobians are the
+    derivatives G (R, P, 3) with respect to their point times the point's J_world (P, 3, D): the R residuals of a
+    point (one per camera and term) summed into its 3 x 3 block first, so that the D x D products are per point,
+    not per residual."""
+    used = w > 0  # False for NaN weights too (a residual NaN where a point did not project)
+    w, r = np.where(used, w, 0.0), np.where(used, r, 0.0)
     G = np.where(used[..., None], G, 0.0)
-    M = np.einsum("kpi,kpj->pij", w[..., None] * G, G)  # (P, 3, 3)
-    v = np.einsum("kp,kpi->pi", w * r, G)  # (P, 3)
+    M = np.einsum("rpi,rpj->pij", w[..., None] * G, G)  # (P, 3, 3)
+    v = np.einsum("rp,rpi->pi", w * r, G)  # (P, 3)
     J = J_world.reshape(-1, J_world.shape[-1])  # (P * 3, D)
     return J.T @ (M @ J_world).reshape(J.shape), J.T @ v.ravel()
 
@@ -227,7 +228,7 @@ class ImageTerm:
                             term])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # eq: arrays have no truth value
 class Tracker:
     """A recording's tracking problem: its calibrated cameras, the face model's arrays the fit reads, and the
     solver's settings (TrackParams), so that a run of frames and a neutral registration take their data alone."""
@@ -246,6 +247,7 @@ class Tracker:
 
     @classmethod
     def from_params(cls, cameras: list[Camera], model: FaceModel, p: TrackParams) -> Tracker:
+        """The problem of these cameras with the model's arrays and the stage's solver settings."""
         return cls(cameras, model.x0, model.basis, model.spread, model.landmarks, p.gamma, p.huber_px, p.iterations,
                    p.tolerance, p.min_landmarks, p.max_gap)
 
