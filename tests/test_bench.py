@@ -156,13 +156,16 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     # the weights off landmarks alone's. How fast each runs is the bench's figure: on 4 tiny frames beside the other
     # tests' work even landmarks alone came out slower than E_img in CI.
     objectives = ("landmarks", "full", "full-neutral", "full-both")  # full: the defaults' image_reference, views
+    print("track weight change against landmarks alone, spreads:", {n: round(d["b_change_spreads"], 4)
+                                                                    for n, d in details.items() if "b_change_spreads" in d})
     for cameras in (6, 12):
         for objective in objectives:
             result = details[f"track.fps.tiny.{objective}.cameras{cameras}"]
             assert result["frames"] == result["tracked"] == 4, result
             if objective != "landmarks":
                 change = result["b_change_spreads"]
-                assert math.isfinite(change) and change > 1e-3, (cameras, objective, result)
+                # measured 0.27 to 0.48 spreads on tiny, whose landmarks are coarse (1.7 px): E_img has much to say
+                assert math.isfinite(change) and change > 0.05, (cameras, objective, result)
     assert {n for n in names if n.startswith("track.")} == {f"track.fps.tiny.{o}.cameras{c}" for o in objectives
                                                             for c in (6, 12)}
     # texture_expansion: the knob's sizes; ten frames need more memory than one; ours no worse than GCO's.
