@@ -71,14 +71,14 @@ def track_benchmarks() -> list[Result]:
             neutral_gray = [_grey_frame(folder["capture"], take, cam, p.neutral_frame) for cam in session.cameras]
             samples = model_samples(model, p.image_samples)
             truth = ground_truth(folder["capture"])
+            # objective -> its image_reference (None: landmarks only): the full objective as the defaults set it,
+            # then with the other references
+            objectives = {"landmarks": None, "full": p.image_reference}
+            objectives.update({f"full-{r}": r for r in ("views", "neutral", "both") if r != p.image_reference})
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
                 cameras = [all_cameras[i] for i in pick]
                 tracker = Tracker.from_params(cameras, model, p)
-                # objective -> its image_reference (None: landmarks only): the full objective as the defaults set
-                # it, then with the other references
-                objectives = {"landmarks": None, "full": p.image_reference}
-                objectives.update({f"full-{r}": r for r in ("views", "neutral", "both") if r != p.image_reference})
                 landmarks_b = None
                 for objective, reference in objectives.items():
                     image = None

@@ -262,22 +262,23 @@ class Tracker:
         T, C, K = len(points), len(self.cameras), len(self.spread)
         out = TakeTrack(np.full((T, 6), np.nan), np.full((T, K), np.nan), np.full(T, np.nan), np.full((T, C), np.nan),
                         np.zeros(T, np.int16), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool))
-        model = (self.cameras, self.x0, self.basis, self.spread, self.landmarks)
-        solver = (self.gamma, self.huber_px, self.iterations)
+        cameras, x0, basis, spread, landmarks = self.cameras, self.x0, self.basis, self.spread, self.landmarks
+        gamma, huber_px, iterations = self.gamma, self.huber_px, self.iterations
         pose, b = None, np.zeros(K)
         for t in range(T):
             if triangulated_landmarks(points3d[t]) < self.min_landmarks:
                 pose = None  # lost: the next tracked frame registers afresh
                 continue
             if pose is None:
-                pose = rigid_start(self.x0[self.landmarks], points3d[t])
-                pose = fit_frame(*model, points[t], confidence[t], pose, b, *solver, self.tolerance,
-                                 rigid_only=True).pose6
-            fit = fit_frame(*model, points[t], confidence[t], pose, b, *solver, self.tolerance)
+                pose = rigid_start(x0[landmarks], points3d[t])
+                pose = fit_frame(cameras, x0, basis, spread, landmarks, points[t], confidence[t], pose, b, gamma,
+                                 huber_px, iterations, self.tolerance, rigid_only=True).pose6
+            fit = fit_frame(cameras, x0, basis, spread, landmarks, points[t], confidence[t], pose, b, gamma, huber_px,
+                            iterations, self.tolerance)
             if image is not None:
-                fit = refine_photometric(*model[:4], image.faces, self.landmarks, points[t], confidence[t], fit,
-                                         image.frame(self.cameras, t), *solver, image.tolerance, image.blurs_px,
-                                         image.rounds, image.min_noise_px)
+                fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points[t], confidence[t],
+                                         fit, image.frame(cameras, t), gamma, huber_px, iterations, image.tolerance,
+                                         image.blurs_px, image.rounds, image.min_noise_px)
             pose, b = fit.pose6, fit.b
             out.pose[t], out.b[t], out.rmse_px[t], out.residual_px[t] = fit.pose6, fit.b, fit.rmse_px, fit.residual_px
             out.iterations[t], out.converged[t], out.tracked[t] = fit.iterations, fit.converged, True
