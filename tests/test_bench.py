@@ -155,7 +155,7 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     # track: every objective tracked the bench's frames at each camera count, and E_img (each image reference) moved
     # the weights off landmarks alone's. How fast each runs is the bench's figure: on 4 tiny frames beside the other
     # tests' work even landmarks alone came out slower than E_img in CI.
-    objectives = ("landmarks", "full", "full-neutral", "full-both")  # full: the defaults' image_reference, views
+    objectives = ("landmarks", "full", "full-views", "full-neutral")  # full: the defaults' image_reference, both
     print("track weight change against landmarks alone, spreads:", {n: round(d["b_change_spreads"], 4)
                                                                     for n, d in details.items() if "b_change_spreads" in d})
     for cameras in (6, 12):

@@ -2,9 +2,9 @@
 
 A fan-out over the frames of each take, like landmarks; each chunk registers its first frame afresh
 (rigid fit to the triangulated landmarks) and warm-starts the rest, so chunks are cached and computed
-in any order. The objective is the paper's Eq. 4 (solve.py): landmarks, prior and, by default, E_img
-as multi-view photometric consistency (photometric.py; `image_reference: neutral`: each camera against
-itself at the take's neutral frame, which each chunk registers first; `both`: the two summed). run()
+in any order. The objective is the paper's Eq. 4 (solve.py): landmarks, prior and E_img (photometric.py),
+by default (`image_reference: both`) multi-view photometric consistency plus each camera against itself at
+the take's neutral frame, which each chunk registers first; `views` or `neutral` keeps one of the two. run()
 joins the chunks per take (artifact.py, read by TrackArtifact), records the metrics, draws the report.
 With a synthetic recording's ground truth, each chunk also scores pose, mesh and weights (scoring.py).
 """
