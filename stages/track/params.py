@@ -24,8 +24,8 @@ class TrackParams(BaseModel):
     image_reference: Literal["views", "neutral", "both"] = Field(
         "both", description="E_img: views: the cameras against each other (multi-view consistency); neutral: each "
         "camera against itself at the take's neutral frame (the paper's reference from the neutral registration); "
-        "both: the two terms summed (the closest weights; views alone runs about 1.6 times as fast: "
-        "docs/stages/track.md, session 25)")
+        "both: the two terms summed (the closest weights; views alone runs about 1.6 times as fast in the bench, "
+        "1.35 in the stage: docs/stages/track.md, session 25)")
     neutral_frame: int = Field(0, ge=0, description="E_img against the neutral frame: the take's frame that is neutral")
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
     image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")

@@ -1,4 +1,5 @@
-"""E_img of the paper's Eq. 4 as multi-view photometric consistency (the choice and its figures: docs/stages/track.md).
+"""E_img of the paper's Eq. 4: multi-view photometric consistency, by default summed with each camera against
+itself at a neutral frame (the choice and its figures: docs/stages/track.md).
 
 For sample vertices v seen by camera c (stages/visibility.py: facing, not grazing, not occluded), the
 residual is r_cv = I_c(pi_c(x_v)) / g_c - a_v: the camera's grey level at the vertex's projection,
@@ -8,9 +9,9 @@ weights by Levenberg-Marquardt with a and g held (an alternation that lowers the
 step). Diffuse shading is the same in every camera, so it cancels: the geometry is right where the
 cameras agree. The images are blurred (coarse to fine) so that the term sees errors of a few pixels.
 
-Against a neutral frame (`NeutralReference`, the paper's form, an option): a_v becomes each camera's own grey level
-of the sample at that frame, times the change of diffuse shading as its normal turned (`shading_ratio`), so that a
-point sliding along the surface shows too. Both at once (`SummedTerms`, an option): the two terms summed.
+Against a neutral frame (`NeutralReference`, the paper's form): a_v becomes each camera's own grey level of the
+sample at that frame, times the change of diffuse shading as its normal turned (`shading_ratio`), so that a point
+sliding along the surface shows too. Both at once (`SummedTerms`, the stage's default): the two terms summed.
 """
 
 from __future__ import annotations
