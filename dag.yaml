@@ -101,7 +101,8 @@ stages:
     description: >-
       Head pose (pose6) and the 15 PCA weights of every frame: Levenberg-Marquardt on Eq. 4, the landmark term
       (confidence-weighted, Huber), E_img (multi-view photometric consistency with per-camera gain, summed with each
-      camera against its neutral frame; depth-tested visibility) and an L2 prior on b; each chunk registered afresh from the triangulated landmarks.
+      camera against its neutral frame; depth-tested visibility) and an L2 prior on b; each chunk registered afresh
+      from the triangulated landmarks.
     inputs: [capture, calibrate, facemodel, landmarks]
     select:
       capture: [session.json, "frames/**", "ground_truth/**", "rig/**"]

@@ -346,6 +346,8 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     """E_img in the paper's form (`image_reference: neutral`): each camera against itself at the take's neutral
     frame, registered first, on tiny's chunk; it must lower the vertex error of a landmarks-only solve, alone and
     summed with the cameras against each other (`both`, the stage's default)."""
+    from dataclasses import replace
+
     from calibration.exports import read_cameras_json
     from stages.capture.session import Session
     from stages.facemodel.model import FaceModel
@@ -378,8 +380,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     args = (lm.points[frames], lm.confidence[frames], lm.points3d[frames])
     gt = ground_truth(capture)
     errors = {}
-    views = tracker.track(*args, ImageTerm.from_params(gray, model.welded_faces, samples,
-                                                       p.model_copy(update={"image_reference": "views"})))
+    views = tracker.track(*args, replace(image, neutral=None))  # the cameras against each other alone
     both = TrackArtifact.load(tiny.artifact("track")).take(take).slice(frames)  # the stage's default, both
     for name, track in (("landmarks", tracker.track(*args)), ("neutral", tracker.track(*args, image)), ("views", views),
                         ("both", both)):
