@@ -30,7 +30,10 @@ class TrackParams(BaseModel):
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
     image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
     image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")
-    image_blur_px: list[float] = Field([1.5], min_length=1, description="E_img: blur of the images per level, coarse to fine")
+    image_blur_px: list[float] = Field([0.5], min_length=1, description=(
+        "E_img: blur of the images per level, coarse to fine; 0.5: the landmark fit starts E_img within a fraction of "
+        "a pixel, and a wider blur takes the fine texture the weakly moved components show in (docs/stages/track.md, "
+        "session 26)"))
     image_rounds: int = Field(1, ge=1, description="E_img: alternations of references and solve per blur level")
     image_tolerance: float = Field(1e-3, gt=0, description="E_img: relative decrease of the cost that ends a solve")
     landmark_noise_px: float = Field(0.25, gt=0, description=(
