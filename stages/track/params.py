@@ -18,19 +18,19 @@ class TrackParams(BaseModel):
     objective: Literal["full", "landmarks"] = Field(
         "full", description="full: E_img + landmarks + prior (Eq. 4); landmarks: without E_img")
     image_weight: float = Field(
-        9.0, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a "
-        "chi-square); 9 with image_solves weights (docs/stages/track.md, session 26); 3 suits pose_and_weights (session "
-        "22: more takes the pose off)")
+        3.0, ge=0, description="E_img: cost of one observation at a residual of image_sigma (the landmark term as a "
+        "chi-square); 3: docs/stages/track.md, the weight against the demo's errors since the samples left the mesh's "
+        "border")
     image_reference: Literal["views", "neutral", "both"] = Field(
         "both", description="E_img: views: the cameras against each other (multi-view consistency); neutral: each "
         "camera against itself at the take's neutral frame (the paper's reference from the neutral registration); "
         "both: the two terms summed (the closest weights; views alone runs about 1.6 times as fast in the bench, "
         "1.35 in the stage: docs/stages/track.md, session 25)")
     neutral_frame: int = Field(0, ge=0, description="E_img against the neutral frame: the take's frame that is neutral")
-    image_solves: Literal["weights", "pose_and_weights"] = Field(
-        "weights", description="E_img: what its solves move: weights: b alone, the pose held at the landmark fit's "
-        "(E_img pulls the pose off where it brings the weakly moved components closer); pose_and_weights: both, as "
-        "Eq. 4 is written (docs/stages/track.md, session 26)")
+    b_refine_weight: float = Field(
+        9.0, ge=0, description="E_img: its weight in a last solve of b alone, the pose held at the full solve's (0: "
+        "none); more of E_img moves the weakly moved components closer but pulls the pose off: 9, three times "
+        "image_weight: docs/stages/track.md, session 26")
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
     image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
     image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")

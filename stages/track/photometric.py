@@ -142,6 +142,10 @@ class PhotometricTerm:
     faces: np.ndarray | None = None  # (F, 3) of the last `set_visibility`: the normals of the shading ratio
     blur_px: float | None = None
 
+    def set_weight(self, weight: float) -> None:
+        """The cost of one observation at a residual of sigma from now on."""
+        self.weight = weight
+
     def set_blur(self, blur_px: float, boxes: list[tuple[int, int, int, int] | None] | None = None) -> None:
         """The image planes at this blur, over each camera's region of the samples it sees (a face is a quarter
         of a frame), with a margin for the blur kernel's reach (4 sigma), Sobel's and bilinear's pixel, and moves
@@ -276,6 +280,10 @@ class SummedTerms:
         views = self.terms[0].camera_views(world, faces)  # one depth test per camera for all the terms
         for term in self.terms:
             term.set_visibility(world, faces, views)
+
+    def set_weight(self, weight: float) -> None:
+        for term in self.terms:
+            term.set_weight(weight)
 
     def set_blur(self, blur_px: float) -> None:
         """One set of planes for all the terms, over the union of the regions their samples take (inside each

@@ -176,13 +176,13 @@ def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray,
                        landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, fit: FrameFit,
                        term: PhotometricTerm | SummedTerms, gamma: float, huber_px: float, iterations: int,
                        image_tolerance: float, blurs_px: tuple[float, ...], rounds: int, min_noise_px: float,
-                       b_only: bool = False) -> FrameFit:
+                       b_refine_weight: float = 0.0) -> FrameFit:
     """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine)
     `rounds` alternations of the references (gains and appearances, or against a neutral frame gains and shading
     ratios) and a Levenberg-Marquardt solve, which
-    stops at a relative decrease of image_tolerance (image noise makes the last digits meaningless). b_only: the
-    solves move b alone, the pose held at the landmark fit's (E_img pulls the pose off where it brings the weakly
-    moved components closer: docs/stages/track.md, session 26)."""
+    stops at a relative decrease of image_tolerance (image noise makes the last digits meaningless). With
+    b_refine_weight, a last solve of b alone, the pose held, with E_img at that weight: more of E_img pulls the pose
+    off where it moves the weakly moved components closer (docs/stages/track.md, session 26)."""
     total_iterations = fit.iterations
     # the landmark term as a chi-square: divided by the landmarks' noise variance, estimated from the landmark
     # fit's residual (at least min_noise_px), so that E_img counts for more where the landmarks are poor
@@ -193,8 +193,14 @@ def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray,
         for _ in range(rounds):
             term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b))
             fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma * scale,
-                            huber_px, iterations, image_tolerance, photometric=term, landmark_scale=scale, b_only=b_only)
+                            huber_px, iterations, image_tolerance, photometric=term, landmark_scale=scale)
             total_iterations += fit.iterations
+    if b_refine_weight > 0:
+        term.set_weight(b_refine_weight)
+        term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b))
+        fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma * scale,
+                        huber_px, iterations, image_tolerance, photometric=term, landmark_scale=scale, b_only=True)
+        total_iterations += fit.iterations
     fit.iterations = total_iterations
     return fit
 
@@ -213,7 +219,7 @@ class ImageTerm:
     rounds: int
     tolerance: float
     min_noise_px: float  # TrackParams.landmark_noise_px
-    b_only: bool = False  # TrackParams.image_solves "weights": E_img moves b alone, the pose held
+    b_refine_weight: float = 0.0  # TrackParams.b_refine_weight: E_img's weight in a last solve of b alone (0: none)
     neutral: NeutralReference | None = None  # set: each camera against itself at the neutral frame
     with_views: bool = False  # with `neutral`: the cameras against each other as well (image_reference: both)
 
@@ -222,7 +228,7 @@ class ImageTerm:
                     p: TrackParams) -> ImageTerm:
         """E_img as the stage's params set it (the reference against the neutral frame is registered apart)."""
         return cls(gray, faces, samples, p.image_weight, p.image_sigma, p.image_huber, tuple(p.image_blur_px),
-                   p.image_rounds, p.image_tolerance, p.landmark_noise_px, p.image_solves == "weights",
+                   p.image_rounds, p.image_tolerance, p.landmark_noise_px, p.b_refine_weight,
                    with_views=p.image_reference == "both")
 
     def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm | SummedTerms:
@@ -284,7 +290,7 @@ class Tracker:
             if image is not None:
                 fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points[t], confidence[t],
                                          fit, image.frame(cameras, t), gamma, huber_px, iterations, image.tolerance,
-                                         image.blurs_px, image.rounds, image.min_noise_px, image.b_only)
+                                         image.blurs_px, image.rounds, image.min_noise_px, image.b_refine_weight)
             pose, b = fit.pose6, fit.b
             out.pose[t], out.b[t], out.rmse_px[t], out.residual_px[t] = fit.pose6, fit.b, fit.rmse_px, fit.residual_px
             out.iterations[t], out.converged[t], out.tracked[t] = fit.iterations, fit.converged, True
