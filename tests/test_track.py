@@ -63,6 +63,13 @@ def test_a_frame_is_recovered_from_exact_landmarks(model):
     assert fit.converged and fit.rmse_px < 1e-6
     np.testing.assert_allclose(fit.pose6, truth_pose, atol=1e-7)
     np.testing.assert_allclose(fit.b, truth_b, atol=1e-7)
+    # b alone (refine_photometric's last solve with b_refine_weight): the pose stays where it is given, to the bit
+    held = truth_pose + np.array([0.0, 0.0, 0.0, 0.0002, 0.0, 0.0])  # 0.2 mm off in x
+    b_only = fit_frame(cams, x0, basis, spread, landmarks, points, np.ones((6, 68)), held, np.zeros(15), gamma=0.0,
+                       iterations=50, tolerance=1e-14, b_only=True)
+    np.testing.assert_array_equal(b_only.pose6, held)
+    assert np.abs(b_only.b - truth_b).max() > 1e-3 * spread.max()  # b takes up what it can of the pose's error
+    assert 1e-4 < b_only.rmse_px < 0.05  # most of a 0.2-mm shift, not all of it (measured 0.011 px)
 
 
 def test_one_camera_of_noise_leaves_the_errors_within_twice_the_clean_ones(model):

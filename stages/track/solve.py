@@ -151,7 +151,7 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
         while damping < 1e8:
             step = np.zeros(6 + K)
             step[free] = np.linalg.solve(Hf + damping * np.diag(np.diag(Hf) + 1e-12), -gf)
-            trial_pose, trial_b = perturbed(pose6, step), b + step[6:]
+            trial_pose, trial_b = (pose6 if b_only else perturbed(pose6, step)), b + step[6:]
             trial, trial_g, trial_H, trial_errors = evaluate(trial_pose, trial_b)
             if trial <= current:
                 pose6, b, g, H, errors = trial_pose, trial_b, trial_g, trial_H, trial_errors
