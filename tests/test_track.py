@@ -63,13 +63,20 @@ def test_a_frame_is_recovered_from_exact_landmarks(model):
     assert fit.converged and fit.rmse_px < 1e-6
     np.testing.assert_allclose(fit.pose6, truth_pose, atol=1e-7)
     np.testing.assert_allclose(fit.b, truth_b, atol=1e-7)
-    # b alone (refine_photometric's last solve with b_refine_weight): the pose stays where it is given, to the bit
-    held = truth_pose + np.array([0.0, 0.0, 0.0, 0.0002, 0.0, 0.0])  # 0.2 mm off in x
-    b_only = fit_frame(cams, x0, basis, spread, landmarks, points, np.ones((6, 68)), held, np.zeros(15), gamma=0.0,
+    # b alone (refine_photometric's last solve with b_refine_weight): the pose stays where it is given, to the bit,
+    # and b, started at the truth, takes up what it can of the pose's error
+    held = truth_pose + np.array([0.0002, 0.0, 0.0, 0.0, 0.0, 0.0])  # 0.2 mm off in x
+    moved = np.stack([c.project(posed_mesh(x0, basis, held, truth_b, landmarks)) for c in cams])
+    start_px = float(np.sqrt(((moved - points) ** 2).sum(-1).mean()))
+    b_only = fit_frame(cams, x0, basis, spread, landmarks, points, np.ones((6, 68)), held, truth_b, gamma=0.0,
                        iterations=50, tolerance=1e-14, b_only=True)
     np.testing.assert_array_equal(b_only.pose6, held)
-    assert np.abs(b_only.b - truth_b).max() > 1e-3 * spread.max()  # b takes up what it can of the pose's error
-    assert 1e-4 < b_only.rmse_px < 0.05  # most of a 0.2-mm shift, not all of it (measured 0.011 px)
+    assert np.abs(b_only.b - truth_b).max() > 0.01 * spread.max()
+    # a shift the basis cannot hold: b lowers the error a little (measured 0.147 px from 0.159), the pose not at all
+    assert 0.5 * start_px < b_only.rmse_px < 0.97 * start_px, (b_only.rmse_px, start_px)
+    with pytest.raises(ValueError, match="rigid_only"):
+        fit_frame(cams, x0, basis, spread, landmarks, points, np.ones((6, 68)), held, truth_b, rigid_only=True,
+                  b_only=True)
 
 
 def test_one_camera_of_noise_leaves_the_errors_within_twice_the_clean_ones(model):
@@ -236,6 +243,10 @@ def test_summed_terms_sample_one_set_of_planes_as_each_term_alone_would(model):
     assert 0.3 < used.mean() < 0.9  # the two terms see different observations
     np.testing.assert_array_equal(r[used], np.concatenate([part[0] for part in alone])[used])
     np.testing.assert_array_equal(G[used], np.concatenate([part[1] for part in alone])[used])
+    summed.set_weight(9.0)  # b_refine_weight's last solve: every term at the new weight, the residuals as they were
+    r9, _, w9 = summed.residuals(*moved)
+    np.testing.assert_array_equal(w9, 3.0 * w)
+    np.testing.assert_array_equal(r9, r)
 
 
 def test_shading_ratio_recovers_the_gains_and_the_light_of_turned_normals():

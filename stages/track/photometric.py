@@ -282,6 +282,7 @@ class SummedTerms:
             term.set_visibility(world, faces, views)
 
     def set_weight(self, weight: float) -> None:
+        """Every term's cost of one observation at a residual of sigma from now on."""
         for term in self.terms:
             term.set_weight(weight)
 

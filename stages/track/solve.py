@@ -117,6 +117,8 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
     alone, the pose held (refine_photometric's last solve).
     photometric: E_img with its references set (photometric.py), added to the landmark and prior terms.
     landmark_scale multiplies the landmark term (1 / the landmarks' noise variance, in refine_photometric)."""
+    if rigid_only and b_only:
+        raise ValueError("fit_frame: rigid_only holds b and b_only holds the pose; ask for one of them")
     weights = landmark_scale * np.where(np.isfinite(points).all(axis=-1), confidence, 0.0)
     K = len(b)
     free = np.arange(6) if rigid_only else np.arange(6, 6 + K) if b_only else np.arange(6 + K)
