@@ -116,8 +116,7 @@ def test_tiny_preset_track_end_to_end(tiny):
     assert m["landmark_rmse_px"] < 2.5
     # the tiny preset's landmarks are coarse (12 training faces, six cameras in one ring: about 1.8 px); measured
     # 0.60 deg, 0.68 mm, 1.31 mm with the default E_img, both at a blur of 0.5 px (0.54, 0.69, 1.29 at 1.5; the
-    # issue's targets are for the demo); landmarks alone
-    # leave about 2.9 mm on speech01's frames 16-31 (the tests below)
+    # issue's targets are for the demo); landmarks alone leave about 2.9 mm on speech01's frames 16-31 (below)
     assert m["rot_err_deg"] < 1.0 and m["trans_err_mm"] < 1.5 and m["vertex_rmse_mm"] < 2.0
     # the procedural rig's tongue component moves nothing on the face surface: scored apart from blend_rmse
     assert m["blend_components_hidden"] == 1 and m["blend_components"] + 1 <= 15
