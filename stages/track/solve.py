@@ -153,6 +153,13 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
         while damping < 1e8:
             step = np.zeros(6 + K)
             step[free] = np.linalg.solve(Hf + damping * np.diag(np.diag(Hf) + 1e-12), -gf)
+            # the decrease the Gauss-Newton model promises for this step (g and H are half the cost's gradient and
+            # Hessian); it falls as the damping grows, so below the tolerance no step of this model lowers the cost by
+            # the tolerance and the solve ends without trying (a step that image noise or E_img's interpolated
+            # gradient refuses would otherwise be retried at every damping up to the cap)
+            if -(2 * gf @ step[free] + step[free] @ Hf @ step[free]) <= tolerance * max(current, 1e-12):
+                converged = True
+                break
             trial_pose, trial_b = (pose6 if b_only else perturbed(pose6, step)), b + step[6:]
             trial, trial_g, trial_H, trial_errors = evaluate(trial_pose, trial_b)
             if trial <= current:
@@ -165,7 +172,7 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
         else:
             converged = True  # no step lowers the cost: a minimum at this damping
             break
-        if improved:
+        if converged or improved:
             converged = True
             break
     e2 = ((errors**2).sum(-1)).reshape(weights.shape)
