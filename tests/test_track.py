@@ -79,6 +79,32 @@ def test_a_frame_is_recovered_from_exact_landmarks(model):
                   b_only=True)
 
 
+def test_a_solve_restarted_where_it_ended_tries_no_step(model, monkeypatch):
+    """Levenberg-Marquardt ends where its model promises less than the tolerance: restarted at its own end, a solve
+    evaluates the cost once and tries no step (a step that E_img's interpolated gradient refuses was once retried
+    at every damping up to the cap, a dozen evaluations of the full objective for nothing)."""
+    import stages.track.solve as solve
+
+    x0, basis, landmarks, spread = model
+    cams = _cameras()
+    rng = np.random.default_rng(4)
+    truth_pose, truth_b = np.array([0.0, 0.01, -0.01, -0.1, 0.15, 0.0]), spread * rng.normal(size=15)
+    points = np.stack([c.project(posed_mesh(x0, basis, truth_pose, truth_b, landmarks)) for c in cams])
+    points += rng.normal(scale=0.5, size=points.shape)
+    start = rigid_start(x0[landmarks], posed_mesh(x0, basis, truth_pose, truth_b, landmarks))
+    calls = []
+    block = solve._landmark_block
+    monkeypatch.setattr(solve, "_landmark_block", lambda *args: calls.append(1) or block(*args))
+    first = fit_frame(cams, x0, basis, spread, landmarks, points, np.ones((6, 68)), start, np.zeros(15))
+    evaluations = len(calls)
+    calls.clear()
+    again = fit_frame(cams, x0, basis, spread, landmarks, points, np.ones((6, 68)), first.pose6, first.b)
+    assert first.converged and evaluations >= 3  # from the rigid start, b at 0, it takes steps
+    assert again.converged and again.iterations == 1 and len(calls) == 1
+    np.testing.assert_array_equal(again.pose6, first.pose6)
+    np.testing.assert_array_equal(again.b, first.b)
+
+
 def test_one_camera_of_noise_leaves_the_errors_within_twice_the_clean_ones(model):
     """Landmark noise of 1 px in every camera; then one camera replaced by garbage and given the confidence
     the landmarks stage gives an outlier view (zero), and as a harder case its full weight (Huber alone)."""
@@ -115,7 +141,7 @@ def test_tiny_preset_track_end_to_end(tiny):
     assert m["tracked_frac"] == 1.0 and m["converged_frac"] > 0.95
     assert m["landmark_rmse_px"] < 2.5
     # the tiny preset's landmarks are coarse (12 training faces, six cameras in one ring: about 1.8 px); measured
-    # 0.60 deg, 0.68 mm, 1.31 mm with the default E_img, both at a blur of 0.5 px (0.54, 0.69, 1.29 at 1.5; the
+    # 0.60 deg, 0.68 mm, 1.32 mm with the default E_img, both at a blur of 0.5 px (0.54, 0.69, 1.29 at 1.5; the
     # issue's targets are for the demo); landmarks alone leave about 2.9 mm on speech01's frames 16-31 (below)
     assert m["rot_err_deg"] < 1.0 and m["trans_err_mm"] < 1.5 and m["vertex_rmse_mm"] < 2.0
     # the procedural rig's tongue component moves nothing on the face surface: scored apart from blend_rmse
@@ -168,6 +194,39 @@ def test_photometric_jacobian_matches_finite_differences(model, reference):
         # the Jacobian uses the Sobel gradient of the blurred image, the residual its bilinear interpolant:
         # on a smooth image they agree to a few per cent (a wrong chain rule or scale would be off by far more)
         assert np.median(np.abs(numeric - J[:, k])) < 0.05 * np.median(np.abs(J[:, k])), k
+
+
+def test_photometric_samples_are_reused_only_at_the_same_points_planes_and_cameras(model):
+    """`_grey` hands back its last result where a solve asks again at the same points (its first evaluation, where
+    the references were just set): over the same planes and cameras, and with the Jacobians where they are asked
+    for; anything else samples afresh, and a reused sampling equals a fresh one."""
+    from stages.track.photometric import PhotometricTerm
+
+    x0, basis, _, spread = model
+    rng = np.random.default_rng(6)
+    cameras = _cameras(3)
+    samples = np.arange(0, 200, 2)
+    term = PhotometricTerm(cameras, [_smooth_image(rng) for _ in cameras], samples, 1.0, 0.02, 2.0)
+    term.set_blur(2.0)
+    term.visible = np.ones((len(cameras), len(samples)))
+    points = posed_mesh(x0, basis, np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.05]), spread, samples)
+    plain = term._grey(points, False)
+    assert plain[1] is None and term._grey(points, False) is plain
+    with_jacobian = term._grey(points, True)  # the memo has none: sampled again
+    assert with_jacobian is not plain and with_jacobian[1] is not None
+    np.testing.assert_array_equal(with_jacobian[0], plain[0])
+    assert term._grey(points, False) is with_jacobian and term._grey(points.copy(), True) is with_jacobian
+    moved = term._grey(points + 1e-9, True)
+    assert moved is not with_jacobian and not np.array_equal(moved[0], with_jacobian[0])
+    fewer = np.array([True, False, True])
+    assert term._grey(points, True, fewer) is not term._grey(points, True)
+    term.set_blur(1.0)
+    reblurred = term._grey(points, True)
+    assert not np.array_equal(reblurred[0], with_jacobian[0])
+    fresh = PhotometricTerm(cameras, term.gray, samples, 1.0, 0.02, 2.0)
+    fresh.set_blur(1.0)
+    fresh.visible = term.visible
+    np.testing.assert_array_equal(fresh._grey(points, True)[0], reblurred[0])
 
 
 def test_sample_normal_equations_equal_the_dense_product():
@@ -405,7 +464,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
         scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
-    # measured 2.94 mm landmarks only, 2.05 for the cameras against each other, 1.40 against the neutral frame, 1.22 both
+    # measured 2.94 mm landmarks only, 2.06 for the cameras against each other, 1.44 against the neutral frame, 1.28 both
     # (at the blur of 1.5 px before: 1.86, 0.99, 1.14; tiny's landmarks are 1.8 px off, where a wider blur pays)
     assert errors["neutral"] < 0.85 * errors["landmarks"] and errors["neutral"] < 0.9 * errors["views"]
     assert errors["both"] < 0.85 * errors["landmarks"]

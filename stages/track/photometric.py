@@ -141,6 +141,9 @@ class PhotometricTerm:
     neutral: NeutralReference | None = None
     faces: np.ndarray | None = None  # (F, 3) of the last `set_visibility`: the normals of the shading ratio
     blur_px: float | None = None
+    # the last `_grey`: its planes, cameras, sample points and result, for the next call at the same points (a
+    # solve's first evaluation samples where the references were just set, the last one where the next solve starts)
+    _last_grey: tuple | None = field(default=None, repr=False)
 
     def set_weight(self, weight: float) -> None:
         """The cost of one observation at a residual of sigma from now on."""
@@ -207,6 +210,11 @@ class PhotometricTerm:
         the projections' Jacobians (C, P, 2, 3); zero in the cameras left out: those that see no sample, or those
         not in `cameras` (C,) bool where given."""
         cameras = (self.visible > 0).any(axis=1) if cameras is None else cameras
+        last = self._last_grey
+        if (last is not None and last[0] is self.planes and np.array_equal(last[1], cameras)
+                and last[2].shape == world_samples.shape and np.abs(last[2] - world_samples).max() <= 1e-12
+                and (last[3][1] is not None or not jacobian)):  # the same points to a picometre
+            return last[3]
         values = np.zeros((len(self.cameras), len(self.samples), 3))
         J_px = np.zeros((len(self.cameras), len(self.samples), 2, 3)) if jacobian else None
         for c, cam in enumerate(self.cameras):
@@ -217,14 +225,17 @@ class PhotometricTerm:
             else:
                 px = cam.project(world_samples)
             values[c] = sample_bilinear(self.planes[c], px - self.regions[c][:2], np.float64)
-        return values, J_px
+        result = (values, J_px)
+        self._last_grey = (self.planes, cameras.copy(), world_samples.copy(), result)
+        return result
 
     def set_reference(self, world: np.ndarray, rounds: int = 3, values: np.ndarray | None = None) -> None:
         """Gains and appearances that best explain the samples on the posed mesh world (N, 3) (alternating closed
         forms). Against a neutral frame, the appearances are its grey levels in each camera, times the change of
         diffuse shading its normals have undergone (`shading_ratio`), and the gains and the light are solved.
         values: `_grey` of the samples there, where another term over the same planes has sampled them."""
-        values = self._grey(world[self.samples], False)[0] if values is None else values
+        # with the projections' Jacobians: the solve that follows starts here and takes them from `_grey`'s memo
+        values = self._grey(world[self.samples], True)[0] if values is None else values
         if self.neutral is None:
             gain, appearance = fit_gains(values[..., :1], self.visible, rounds, self.gain)
             self.gain, self.target = gain[:, 0], appearance[:, 0][None]
@@ -298,7 +309,7 @@ class SummedTerms:
             term.planes, term.regions, term.blur_px = first.planes, first.regions, blur_px
 
     def set_reference(self, world: np.ndarray) -> None:
-        values, _ = self.terms[0]._grey(world[self.samples], False, self._cameras())
+        values, _ = self.terms[0]._grey(world[self.samples], True, self._cameras())  # as PhotometricTerm's
         for term in self.terms:
             term.set_reference(world, values=values)
 
