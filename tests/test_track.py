@@ -141,8 +141,9 @@ def test_tiny_preset_track_end_to_end(tiny):
     assert m["tracked_frac"] == 1.0 and m["converged_frac"] > 0.95
     assert m["landmark_rmse_px"] < 2.5
     # the tiny preset's landmarks are coarse (12 training faces, six cameras in one ring: about 1.8 px); measured
-    # 0.60 deg, 0.68 mm, 1.32 mm with the default E_img, both at a blur of 0.5 px (0.54, 0.69, 1.29 at 1.5; the
-    # issue's targets are for the demo); landmarks alone leave about 2.9 mm on speech01's frames 16-31 (below)
+    # 0.60 deg, 0.69 mm, 1.32 mm with the default E_img, both at a blur of 0.5 px, b refined at weight 9 (0.54,
+    # 0.69, 1.29 at 1.5 px without it; the issue's targets are for the demo); landmarks alone leave about 2.9 mm on
+    # speech01's frames 16-31 (below)
     assert m["rot_err_deg"] < 1.0 and m["trans_err_mm"] < 1.5 and m["vertex_rmse_mm"] < 2.0
     # the procedural rig's tongue component moves nothing on the face surface: scored apart from blend_rmse
     assert m["blend_components_hidden"] == 1 and m["blend_components"] + 1 <= 15
@@ -464,8 +465,9 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
         scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
-    # measured 2.94 mm landmarks only, 2.06 for the cameras against each other, 1.44 against the neutral frame, 1.28 both
-    # (at the blur of 1.5 px before: 1.86, 0.99, 1.14; tiny's landmarks are 1.8 px off, where a wider blur pays)
+    # measured 2.94 mm landmarks only, 2.04 for the cameras against each other, 1.48 against the neutral frame, 1.14 both
+    # with b refined at weight 9 (2.06, 1.44, 1.28 without; at the blur of 1.5 px before: 1.86, 0.99, 1.14; tiny's
+    # landmarks are 1.8 px off, where a wider blur pays)
     assert errors["neutral"] < 0.85 * errors["landmarks"] and errors["neutral"] < 0.9 * errors["views"]
     assert errors["both"] < 0.85 * errors["landmarks"]
 

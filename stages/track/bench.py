@@ -1,6 +1,7 @@
 """Track benchmarks on a synthetic preset (FACESTUDIO_BENCH_PRESET, default demo): frames per second of the
-solve on 2 cores for landmarks-only and the full objective (E_img as the defaults set it, `full`, and with each
-other image_reference, `full-<reference>`, its neutral registration inside the time as in a chunk of the stage),
+solve on 2 cores for landmarks-only and the full objective (E_img as the defaults set it, `full`, with each
+other image_reference, `full-<reference>`, its neutral registration inside the time as in a chunk of the stage, and
+without the last solve of b alone, `full-unrefined`),
 against the camera count (6, 12 and 32: the studio preset's). The 32-camera case cycles the preset's cameras, so
 the cost of 32 views is measured on real frames. FACESTUDIO_BENCH_STORE reuses a store that has the preset's stages up to
 facemodel and landmarks (default: a fresh temporary one).
@@ -75,6 +76,7 @@ def track_benchmarks() -> list[Result]:
             # then with the other references
             objectives = {"landmarks": None, "full": p.image_reference}
             objectives.update({f"full-{r}": r for r in ("views", "neutral", "both") if r != p.image_reference})
+            objectives["full-unrefined"] = p.image_reference  # the defaults without b_refine_weight's last solve
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
                 cameras = [all_cameras[i] for i in pick]
@@ -84,8 +86,11 @@ def track_benchmarks() -> list[Result]:
                     image = None
                     t0 = time.perf_counter()
                     if reference is not None:
+                        update = {"image_reference": reference}
+                        if objective == "full-unrefined":
+                            update["b_refine_weight"] = 0.0
                         image = ImageTerm.from_params([[g[i] for i in pick] for g in gray], model.welded_faces, samples,
-                                                      p.model_copy(update={"image_reference": reference}))
+                                                      p.model_copy(update=update))
                         if reference != "views":  # as each chunk of the stage does, inside the time
                             n = p.neutral_frame
                             _, image.neutral = tracker.register_neutral(lm.points[n][pick], lm.confidence[n][pick],
@@ -105,7 +110,7 @@ def track_benchmarks() -> list[Result]:
                         scores = score_chunk(truth, folder["capture"] / "rig", take, frames, cameras, model, track)
                         details.update({k: float(np.sqrt(np.nanmean(scores[k] ** 2)))
                                         for k in ("vertex_rmse_mm", "rot_err_deg", "trans_err_mm")})
-                    default = reference in (None, p.image_reference)  # the issue's targets: landmarks and full
+                    default = objective in ("landmarks", "full")  # the issue's targets
                     target = "> 3 with 12 cameras (goal >= 10)" if count == 12 and default else None
                     results.append({"name": f"track.fps.{preset}.{objective}.cameras{count}", "value": fps, "unit": "fps",
                                     "target": target, "details": details})

@@ -28,10 +28,10 @@ class TrackParams(BaseModel):
         "1.35 in the stage: docs/stages/track.md, session 25)")
     neutral_frame: int = Field(0, ge=0, description="E_img against the neutral frame: the take's frame that is neutral")
     b_refine_weight: float = Field(
-        0.0, ge=0, description="E_img: its weight in a last solve of b alone, the pose held at the full solve's (0: "
+        9.0, ge=0, description="E_img: its weight in a last solve of b alone, the pose held at the full solve's (0: "
         "none). More of E_img brings the weakly moved components closer but pulls the pose off; 9 (three times "
-        "image_weight) takes the demo's blend_rmse from 0.194 to 0.172 at about 60 % of the speed, under the goal of "
-        "10 frames per second: docs/stages/track.md, session 26")
+        "image_weight) takes the demo's blend_rmse from 0.194 to 0.172 for about a fifth of the speed: "
+        "docs/stages/track.md, sessions 26 and 27")
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
     image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
     image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")
