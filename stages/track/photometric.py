@@ -143,7 +143,7 @@ class PhotometricTerm:
     blur_px: float | None = None
     # the last `_grey`: its planes, cameras, sample points and result, for the next call at the same points (a
     # solve's first evaluation samples where the references were just set, the last one where the next solve starts)
-    _last_grey: tuple | None = field(default=None, repr=False)
+    _last_grey: tuple | None = field(default=None, init=False, repr=False)
 
     def set_weight(self, weight: float) -> None:
         """The cost of one observation at a residual of sigma from now on."""

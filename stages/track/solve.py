@@ -116,7 +116,9 @@ def fit_frame(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray, spread: 
     components' standard deviations. rigid_only: the pose alone, b held (the initial registration); b_only: b
     alone, the pose held (refine_photometric's last solve).
     photometric: E_img with its references set (photometric.py), added to the landmark and prior terms.
-    landmark_scale multiplies the landmark term (1 / the landmarks' noise variance, in refine_photometric)."""
+    landmark_scale multiplies the landmark term (1 / the landmarks' noise variance, in refine_photometric).
+    Converged: a step lowered the cost by at most `tolerance` of it, the model promised no more than that for the
+    next step, or no step lowered it at any damping; otherwise the solve stopped at `iterations`."""
     if rigid_only and b_only:
         raise ValueError("fit_frame: rigid_only holds b and b_only holds the pose; ask for one of them")
     weights = landmark_scale * np.where(np.isfinite(points).all(axis=-1), confidence, 0.0)
