@@ -163,18 +163,27 @@ def _smooth_image(rng: np.random.Generator, width: int = 640, height: int = 480)
     return np.clip(cv2.resize(coarse, (width, height), interpolation=cv2.INTER_CUBIC), 0, 255).astype(np.uint8)
 
 
+def _image_term(rng: np.random.Generator, n_cameras: int, blur_px: float):
+    """Cameras, every other vertex of the model fixture as samples, and a PhotometricTerm over smooth random images
+    at that blur, every sample seen by every camera."""
+    from stages.track.photometric import PhotometricTerm
+
+    cameras = _cameras(n_cameras)
+    samples = np.arange(0, 200, 2)
+    term = PhotometricTerm(cameras, [_smooth_image(rng) for _ in cameras], samples, 1.0, 0.02, 2.0)
+    term.set_blur(blur_px)
+    term.visible = np.ones((len(cameras), len(samples)))
+    return cameras, samples, term
+
+
 @pytest.mark.parametrize("reference", ["views", "neutral"])
 def test_photometric_jacobian_matches_finite_differences(model, reference):
     from stages.mesh_geometry import vertex_normals
-    from stages.track.photometric import NeutralReference, PhotometricTerm
+    from stages.track.photometric import NeutralReference
 
     x0, basis, _, spread = model
     rng = np.random.default_rng(5)
-    cameras = _cameras(4)
-    samples = np.arange(0, 200, 2)
-    term = PhotometricTerm(cameras, [_smooth_image(rng) for _ in cameras], samples, 1.0, 0.02, 2.0)
-    term.set_blur(4.0)
-    term.visible = np.ones((len(cameras), len(samples)))
+    cameras, samples, term = _image_term(rng, 4, 4.0)
     pose, b = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.05]), spread * rng.normal(size=15)
     world, J_world = posed_mesh(x0, basis, pose, b, samples, jacobian=True)
     if reference == "neutral":  # the reference: these images at another shape, so that the residuals are not zero
@@ -204,12 +213,7 @@ def test_photometric_samples_are_reused_only_at_the_same_points_planes_and_camer
     from stages.track.photometric import PhotometricTerm
 
     x0, basis, _, spread = model
-    rng = np.random.default_rng(6)
-    cameras = _cameras(3)
-    samples = np.arange(0, 200, 2)
-    term = PhotometricTerm(cameras, [_smooth_image(rng) for _ in cameras], samples, 1.0, 0.02, 2.0)
-    term.set_blur(2.0)
-    term.visible = np.ones((len(cameras), len(samples)))
+    cameras, samples, term = _image_term(np.random.default_rng(6), 3, 2.0)
     points = posed_mesh(x0, basis, np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.05]), spread, samples)
     plain = term._grey(points, False)
     assert plain[1] is None and term._grey(points, False) is plain
