@@ -155,7 +155,8 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
     # track: every objective tracked the bench's frames at each camera count, and E_img (each image reference) moved
     # the weights off landmarks alone's. How fast each runs is the bench's figure: on 4 tiny frames beside the other
     # tests' work even landmarks alone came out slower than E_img in CI.
-    objectives = ("landmarks", "full", "full-views", "full-neutral")  # full: the defaults' image_reference, both
+    # full: the defaults' image_reference, both; full-unrefined: the same without b_refine_weight's last solve of b
+    objectives = ("landmarks", "full", "full-views", "full-neutral", "full-unrefined")
     print("track weight change against landmarks alone, spreads:", {n: round(d["b_change_spreads"], 4)
                                                                     for n, d in details.items() if "b_change_spreads" in d})
     for cameras in (6, 12):
@@ -166,6 +167,11 @@ def test_bench_smoke_on_tiny(tiny_copy: TinyRun, tmp_path: Path):
                 change = result["b_change_spreads"]
                 # measured 0.27 to 0.48 spreads on tiny, whose landmarks are coarse (1.7 px): E_img has much to say
                 assert math.isfinite(change) and change > 0.05, (cameras, objective, result)
+        # the last solve of b alone, at E_img's weight 9, moves them further: measured 0.51 and 0.54 spreads against
+        # 0.31 and 0.32 without it
+        full, unrefined = (details[f"track.fps.tiny.{o}.cameras{cameras}"]["b_change_spreads"]
+                           for o in ("full", "full-unrefined"))
+        assert full > unrefined + 0.05, (cameras, full, unrefined)
     assert {n for n in names if n.startswith("track.")} == {f"track.fps.tiny.{o}.cameras{c}" for o in objectives
                                                             for c in (6, 12)}
     # texture_expansion: the knob's sizes; ten frames need more memory than one; ours no worse than GCO's.
