@@ -72,26 +72,24 @@ def track_benchmarks() -> list[Result]:
             neutral_gray = [_grey_frame(folder["capture"], take, cam, p.neutral_frame) for cam in session.cameras]
             samples = model_samples(model, p.image_samples)
             truth = ground_truth(folder["capture"])
-            # objective -> its image_reference (None: landmarks only): the full objective as the defaults set it,
-            # then with the other references
-            objectives = {"landmarks": None, "full": p.image_reference}
-            objectives.update({f"full-{r}": r for r in ("views", "neutral", "both") if r != p.image_reference})
-            objectives["full-unrefined"] = p.image_reference  # the defaults without b_refine_weight's last solve
+            # objective -> its track params (None: landmarks only): the full objective as the defaults set it, with
+            # the other references, and without b_refine_weight's last solve of b alone
+            objectives = {"landmarks": None, "full": p}
+            objectives.update({f"full-{r}": p.model_copy(update={"image_reference": r})
+                               for r in ("views", "neutral", "both") if r != p.image_reference})
+            objectives["full-unrefined"] = p.model_copy(update={"b_refine_weight": 0.0})
             for count in bench_cameras():
                 pick = np.arange(count) % len(all_cameras)
                 cameras = [all_cameras[i] for i in pick]
                 tracker = Tracker.from_params(cameras, model, p)
                 landmarks_b = None
-                for objective, reference in objectives.items():
+                for objective, params in objectives.items():
                     image = None
                     t0 = time.perf_counter()
-                    if reference is not None:
-                        update = {"image_reference": reference}
-                        if objective == "full-unrefined":
-                            update["b_refine_weight"] = 0.0
+                    if params is not None:
                         image = ImageTerm.from_params([[g[i] for i in pick] for g in gray], model.welded_faces, samples,
-                                                      p.model_copy(update=update))
-                        if reference != "views":  # as each chunk of the stage does, inside the time
+                                                      params)
+                        if params.image_reference != "views":  # as each chunk of the stage does, inside the time
                             n = p.neutral_frame
                             _, image.neutral = tracker.register_neutral(lm.points[n][pick], lm.confidence[n][pick],
                                                                         lm.points3d[n], [neutral_gray[i] for i in pick],
@@ -102,7 +100,7 @@ def track_benchmarks() -> list[Result]:
                     details = {"frames": len(frames), "tracked": int(track.tracked.sum()), "take": take,
                                "cameras": f"{count}" + (f" (the preset's {len(all_cameras)}, cycled)"
                                                         if count > len(all_cameras) else "")}
-                    if reference is None:
+                    if params is None:
                         landmarks_b = track.b
                     else:  # what E_img moved: the weights against landmarks alone's, in spreads
                         details["b_change_spreads"] = float(np.sqrt(np.nanmean(((track.b - landmarks_b) / spread) ** 2)))
