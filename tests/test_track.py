@@ -476,6 +476,51 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     assert errors["both"] < 0.85 * errors["landmarks"]
 
 
+def test_huber_scales_give_a_solve_each_and_the_b_alone_solve_its_own(tiny):
+    """image_huber: a solve of pose and weights at each scale, so that two equal scales are two rounds, to the bit;
+    b_refine_huber reaches the last solve of b alone and nothing before it: on one frame of tiny (the cameras
+    against each other, so that no neutral registration runs b's solve as well), the pose is the same to the bit
+    whatever that scale, and b is not."""
+    from pydantic import ValidationError
+
+    from calibration.exports import read_cameras_json
+    from stages.capture.session import Session
+    from stages.facemodel.model import FaceModel
+    from stages.landmarks.artifact import LandmarksArtifact
+    from stages.track import _grey_frame
+    from stages.track.params import TrackParams
+    from stages.track.photometric import model_samples
+    from stages.track.solve import ImageTerm, Tracker
+
+    assert TrackParams(image_huber=1.5).image_huber == [1.5]  # one scale, as the stage took it before
+    for bad in ([], [2.0, 0.0]):
+        with pytest.raises(ValidationError, match="image_huber"):
+            TrackParams(image_huber=bad)
+    capture = tiny.artifact("capture")
+    session = Session.load(capture)
+    cameras = read_cameras_json(tiny.artifact("calibrate") / "cameras.json", session.cameras)
+    model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
+    lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take("speech01")
+    frame = 20
+    gray = [[_grey_frame(capture, "speech01", c, frame) for c in session.cameras]]
+
+    def track(**params):
+        p = TrackParams(image_reference="views", **params)
+        image = ImageTerm.from_params(gray, model.welded_faces, model_samples(model, p.image_samples), p)
+        return Tracker.from_params(cameras, model, p).track(lm.points[[frame]], lm.confidence[[frame]],
+                                                            lm.points3d[[frame]], image)
+
+    twice = track(image_huber=[2.0, 2.0])
+    rounds = track(image_huber=[2.0], image_rounds=2)
+    np.testing.assert_array_equal(twice.pose, rounds.pose)
+    np.testing.assert_array_equal(twice.b, rounds.b)
+    assert not np.array_equal(track(image_huber=[2.0, 0.5]).pose, track(image_huber=[2.0]).pose)
+    by_scale = {scale: track(image_huber=[2.0, 0.5], b_refine_huber=scale) for scale in (0.5, 2.0, 8.0)}
+    for scale in (2.0, 8.0):
+        np.testing.assert_array_equal(by_scale[scale].pose, by_scale[0.5].pose)
+        assert np.abs(by_scale[scale].b - by_scale[0.5].b).max() > 1e-3 * model.spread.min(), scale
+
+
 def test_a_neutral_frame_past_the_take_fails_with_its_name(tiny_copy, tmp_path):
     from conftest import facestudio, tiny_variant
 

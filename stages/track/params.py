@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 
 class TrackParams(BaseModel):
@@ -33,7 +33,14 @@ class TrackParams(BaseModel):
         "image_weight) takes the demo's blend_rmse from 0.194 to 0.172 for about a fifth of the speed: "
         "docs/stages/track.md, sessions 26 and 27")
     image_sigma: float = Field(0.02, gt=0, description="E_img: grey-level scale of a residual (0-1 units)")
-    image_huber: float = Field(2.0, gt=0, description="E_img: Huber scale in units of image_sigma")
+    image_huber: list[Annotated[float, Field(gt=0)]] = Field([2.0], min_length=1, description=(
+        "E_img: Huber scales in units of image_sigma, wide to tight, one solve of pose and weights at each (a single "
+        "value: one solve). [2, 0.5] brings the demo's vertices from 0.194 to 0.185 mm and its rotation from 0.064 to "
+        "0.053 deg, and tiny's vertices from 1.32 to 1.18 mm, for a second solve: the bench's 12 cameras at 8.5 to "
+        "10.5 frames per second against 11.7 to 17.3 (docs/stages/track.md, session 28)"))
+    b_refine_huber: float = Field(2.0, gt=0, description=(
+        "E_img: Huber scale in units of image_sigma in b_refine_weight's solve of b alone; the residuals a tighter "
+        "scale cuts carry the weakly moved components (at 0.5 the demo's blend_rmse is 0.184 against 0.170)"))
     image_samples: int = Field(1000, ge=10, description="E_img: sample vertices over the surface the weights move")
     image_blur_px: list[float] = Field([0.5], min_length=1, description=(
         "E_img: blur of the images per level, coarse to fine; 0.5: the landmark fit starts E_img within a fraction of "
@@ -45,3 +52,9 @@ class TrackParams(BaseModel):
         "E_img: the least noise assumed of the landmarks when their term becomes a chi-square (the landmark fit's "
         "residual, at least this); 0.25: docs/stages/track.md"))
     overlays: int = Field(3, ge=0, description="sample frames with the projected mesh in the report")
+
+    @field_validator("image_huber", mode="before")
+    @classmethod
+    def _one_scale(cls, value):
+        """A single Huber scale, as the stage took before session 28, is a list of one: one solve at it."""
+        return [value] if isinstance(value, (int, float)) else value

@@ -149,6 +149,10 @@ class PhotometricTerm:
         """The cost of one observation at a residual of sigma from now on."""
         self.weight = weight
 
+    def set_huber(self, huber: float) -> None:
+        """The Huber scale of the residuals, in units of sigma, from now on."""
+        self.huber = huber
+
     def set_blur(self, blur_px: float, boxes: list[tuple[int, int, int, int] | None] | None = None) -> None:
         """The image planes at this blur, over each camera's region of the samples it sees (a face is a quarter
         of a frame), with a margin for the blur kernel's reach (4 sigma), Sobel's and bilinear's pixel, and moves
@@ -296,6 +300,12 @@ class SummedTerms:
         """Every term's cost of one observation at a residual of sigma from now on."""
         for term in self.terms:
             term.set_weight(weight)
+
+    def set_huber(self, huber: float) -> None:
+        """The Huber scale of every term's residuals (the solver reads `huber`), in units of sigma, from now on."""
+        self.huber = huber
+        for term in self.terms:
+            term.set_huber(huber)
 
     def set_blur(self, blur_px: float) -> None:
         """One set of planes for all the terms, over the union of the regions their samples take (inside each

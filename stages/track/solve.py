@@ -187,13 +187,16 @@ def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray,
                        landmarks: np.ndarray, points: np.ndarray, confidence: np.ndarray, fit: FrameFit,
                        term: PhotometricTerm | SummedTerms, gamma: float, huber_px: float, iterations: int,
                        image_tolerance: float, blurs_px: tuple[float, ...], rounds: int, min_noise_px: float,
-                       b_refine_weight: float = 0.0) -> FrameFit:
-    """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine)
-    `rounds` alternations of the references (gains and appearances, or against a neutral frame gains and shading
-    ratios) and a Levenberg-Marquardt solve, which
+                       b_refine_weight: float = 0.0, b_refine_huber: float | None = None,
+                       hubers: tuple[float, ...] = ()) -> FrameFit:
+    """The full objective from a landmark fit: visibility on its mesh, then per blur level (coarse to fine) and per
+    Huber scale in `hubers` (wide to tight; none: the term's own) `rounds` alternations of the references (gains and
+    appearances, or against a neutral frame gains and shading ratios) and a Levenberg-Marquardt solve, which
     stops at a relative decrease of image_tolerance (image noise makes the last digits meaningless). With
-    b_refine_weight, a last solve of b alone, the pose held, with E_img at that weight: more of E_img pulls the pose
-    off where it moves the weakly moved components closer (docs/stages/track.md, session 26)."""
+    b_refine_weight, a last solve of b alone, the pose held, with E_img at that weight (and at Huber scale
+    b_refine_huber, where given): more of E_img pulls the pose off where it moves the weakly moved components closer
+    (docs/stages/track.md, session 26), and the residuals that a tight Huber scale cuts in the pose's solve are those
+    that carry these components (session 28)."""
     total_iterations = fit.iterations
     # the landmark term as a chi-square: divided by the landmarks' noise variance, estimated from the landmark
     # fit's residual (at least min_noise_px), so that E_img counts for more where the landmarks are poor
@@ -201,13 +204,18 @@ def refine_photometric(cameras: list[Camera], x0: np.ndarray, basis: np.ndarray,
     term.set_visibility(posed_mesh(x0, basis, fit.pose6, fit.b), faces)  # moves of a millimetre or two do not change it
     for blur in blurs_px:
         term.set_blur(blur)
-        for _ in range(rounds):
-            term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b))
-            fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma * scale,
-                            huber_px, iterations, image_tolerance, photometric=term, landmark_scale=scale)
-            total_iterations += fit.iterations
+        for huber in hubers or (term.huber,):
+            term.set_huber(huber)
+            for _ in range(rounds):
+                term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b))
+                fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b,
+                                gamma * scale, huber_px, iterations, image_tolerance, photometric=term,
+                                landmark_scale=scale)
+                total_iterations += fit.iterations
     if b_refine_weight > 0:
         term.set_weight(b_refine_weight)
+        if b_refine_huber is not None:
+            term.set_huber(b_refine_huber)
         term.set_reference(posed_mesh(x0, basis, fit.pose6, fit.b))
         fit = fit_frame(cameras, x0, basis, spread, landmarks, points, confidence, fit.pose6, fit.b, gamma * scale,
                         huber_px, iterations, image_tolerance, photometric=term, landmark_scale=scale, b_only=True)
@@ -225,12 +233,13 @@ class ImageTerm:
     samples: np.ndarray  # (P,) vertex ids (photometric.model_samples)
     weight: float
     sigma: float
-    huber: float
+    hubers: tuple[float, ...]  # TrackParams.image_huber: a solve at each scale, wide to tight
     blurs_px: tuple[float, ...]
     rounds: int
     tolerance: float
     min_noise_px: float  # TrackParams.landmark_noise_px
     b_refine_weight: float = 0.0  # TrackParams.b_refine_weight: E_img's weight in a last solve of b alone (0: none)
+    b_refine_huber: float | None = None  # TrackParams.b_refine_huber: E_img's Huber scale there (None: the last)
     neutral: NeutralReference | None = None  # set: each camera against itself at the neutral frame
     with_views: bool = False  # with `neutral`: the cameras against each other as well (image_reference: both)
 
@@ -238,16 +247,16 @@ class ImageTerm:
     def from_params(cls, gray: list[list[np.ndarray | None]], faces: np.ndarray, samples: np.ndarray,
                     p: TrackParams) -> ImageTerm:
         """E_img as the stage's params set it (the reference against the neutral frame is registered apart)."""
-        return cls(gray, faces, samples, p.image_weight, p.image_sigma, p.image_huber, tuple(p.image_blur_px),
-                   p.image_rounds, p.image_tolerance, p.landmark_noise_px, p.b_refine_weight,
+        return cls(gray, faces, samples, p.image_weight, p.image_sigma, tuple(p.image_huber), tuple(p.image_blur_px),
+                   p.image_rounds, p.image_tolerance, p.landmark_noise_px, p.b_refine_weight, p.b_refine_huber,
                    with_views=p.image_reference == "both")
 
     def frame(self, cameras: list[Camera], t: int) -> PhotometricTerm | SummedTerms:
-        term = PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber,
+        term = PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.hubers[0],
                                neutral=self.neutral)
         if self.neutral is None or not self.with_views:
             return term
-        return SummedTerms([PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.huber),
+        return SummedTerms([PhotometricTerm(cameras, self.gray[t], self.samples, self.weight, self.sigma, self.hubers[0]),
                             term])
 
 
@@ -301,7 +310,8 @@ class Tracker:
             if image is not None:
                 fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points[t], confidence[t],
                                          fit, image.frame(cameras, t), gamma, huber_px, iterations, image.tolerance,
-                                         image.blurs_px, image.rounds, image.min_noise_px, image.b_refine_weight)
+                                         image.blurs_px, image.rounds, image.min_noise_px, image.b_refine_weight,
+                                         image.b_refine_huber, image.hubers)
             pose, b = fit.pose6, fit.b
             out.pose[t], out.b[t], out.rmse_px[t], out.residual_px[t] = fit.pose6, fit.b, fit.rmse_px, fit.residual_px
             out.iterations[t], out.converged[t], out.tracked[t] = fit.iterations, fit.converged, True
