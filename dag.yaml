@@ -119,6 +119,8 @@ stages:
       - {check: "trans_err_mm < 1.0", severity: warn, optional: true}
       - {check: "vertex_rmse_mm < 1.5", severity: warn, optional: true}
       - {check: "blend_rmse < 0.15", severity: warn, optional: true}
+      # the landmarks and E_img disagree on the level by more than this: coarse landmarks (more clicks) or a biased E_img
+      - {check: "level_shift_mm < 0.5", severity: warn, optional: true}
   texture:
     run: stages.texture:run
     description: >-

@@ -141,10 +141,12 @@ def test_tiny_preset_track_end_to_end(tiny):
     assert m["tracked_frac"] == 1.0 and m["converged_frac"] > 0.95
     assert m["landmark_rmse_px"] < 2.5
     # the tiny preset's landmarks are coarse (12 training faces, six cameras in one ring: about 1.8 px); measured
-    # 0.60 deg, 0.69 mm, 1.32 mm with the default E_img, both at a blur of 0.5 px, b refined at weight 9 (0.54,
-    # 0.69, 1.29 at 1.5 px without it; the issue's targets are for the demo); landmarks alone leave about 2.9 mm on
+    # 0.53 deg, 1.27 mm, 1.59 mm with the default E_img, both at a blur of 0.5 px, b refined at weight 9, the level
+    # from the landmarks (0.60, 0.69, 1.32 as the full solve came: coarse landmarks give a coarse level; the issue's
+    # targets are for the demo, where the level brings the vertices closer); landmarks alone leave about 2.9 mm on
     # speech01's frames 16-31 (below)
     assert m["rot_err_deg"] < 1.0 and m["trans_err_mm"] < 1.5 and m["vertex_rmse_mm"] < 2.0
+    assert m["unleveled_vertex_rmse_mm"] < 2.0 and m["level_shift_mm"] > 0  # the level was taken, and its figures kept
     # the procedural rig's tongue component moves nothing on the face surface: scored apart from blend_rmse
     assert m["blend_components_hidden"] == 1 and m["blend_components"] + 1 <= 15
     assert m["basis_floor_mm"] < 0.1  # the procedural rig's 16 targets are nearly spanned by 15 components
@@ -154,6 +156,59 @@ def test_tiny_preset_track_end_to_end(tiny):
     take = art.take("speech01")
     assert take.pose.shape == (session["takes"]["speech01"], 6) and take.b.shape == (session["takes"]["speech01"], 15)
     assert take.tracked.all() and not take.interpolated.any()
+    # the stage's tracks carry their landmark fits and sit at their level: no offset is left against them
+    from stages.track.level import level_offset
+
+    assert np.isfinite(take.pose_landmarks).all() and take.b_landmarks.shape == take.b.shape
+    left_pose, left_b = level_offset([art.take(name) for name in art.takes])
+    assert np.abs(left_pose).max() < 1e-6 and np.abs(left_b).max() < 1e-9  # a micrometre (second order), of a millimetre
+    assert np.abs(take.pose - take.pose_landmarks).max() > 1e-5  # E_img's motion kept: not the landmark fits
+
+
+def test_the_level_takes_the_mean_offset_from_the_landmark_fits_off_every_solved_frame():
+    """level_offset and apply_level: the full solve made of each frame's landmark fit moved by a fixed transform in
+    the model's frame (0.1 mm, 0.06 deg) and the weights by a fixed shift, plus weights' motion of its own that
+    averages zero. The offset comes back to rounding, the levelled poses are the landmark fits', the weights keep
+    their own motion; interpolated frames take no part in the mean, untracked ones stay NaN; per take, each take's
+    own offset."""
+    from calibration.poses import pose6_from_T
+    from stages.track.artifact import TakeTrack
+    from stages.track.level import apply_level, level_metrics, level_offset, level_tracks
+
+    rng = np.random.default_rng(5)
+    offset_pose = np.array([0.1e-3, -0.08e-3, 0.05e-3, 0.6e-3, -0.5e-3, 0.3e-3])
+    offset_b = rng.normal(scale=0.01, size=15)
+
+    def take(n: int, pose6: np.ndarray, b_shift: np.ndarray) -> TakeTrack:
+        pose_l = np.concatenate([rng.normal(scale=0.01, size=(n, 3)) + [0.0, 0.0, 1.0], rng.normal(scale=0.2, size=(n, 3))], 1)
+        b_l = rng.normal(scale=0.02, size=(n, 15))
+        motion = rng.normal(scale=0.005, size=(n, 15))
+        motion -= motion[2:].mean(axis=0)  # frames 0 and 1 are interpolated and untracked below
+        pose_full = pose6_from_T(T_from_pose6(pose_l) @ T_from_pose6(pose6))  # the landmark fit, moved in its frame
+        track = TakeTrack(pose_full, b_l + b_shift + motion, np.zeros(n), np.zeros((n, 2)), np.zeros(n, np.int16),
+                          np.ones(n, bool), np.ones(n, bool), np.zeros(n, bool), pose_l, b_l)
+        track.interpolated[0] = True  # bridged: its landmark fit is NaN and its pose anything
+        track.pose_landmarks[0], track.b_landmarks[0], track.pose[0] = np.nan, np.nan, 5.0
+        track.tracked[1], track.pose[1], track.b[1] = False, np.nan, np.nan
+        return track, motion
+
+    a, motion_a = take(40, offset_pose, offset_b)
+    found_pose, found_b = level_offset([a])
+    assert np.allclose(found_pose, offset_pose, atol=1e-12) and np.allclose(found_b, offset_b, atol=1e-12)
+    levelled = apply_level(a, (found_pose, found_b))
+    assert np.allclose(levelled.pose[2:], a.pose_landmarks[2:], atol=1e-12)
+    assert np.allclose(levelled.b[2:], a.b_landmarks[2:] + motion_a[2:], atol=1e-12)
+    assert np.isnan(levelled.pose[1]).all() and not np.allclose(levelled.pose[0], a.pose[0])
+    assert np.allclose(a.pose[2:], apply_level(a, (np.zeros(6), np.zeros(15))).pose[2:], atol=1e-15)  # a copy, a kept
+
+    b, _ = take(30, -offset_pose, -offset_b)  # a take whose offset is the opposite: per recording they cancel by weight
+    tracks, offsets = level_tracks({"a": a, "b": b}, "take")
+    assert np.allclose(offsets["b"][0], -offset_pose, atol=1e-12) and np.allclose(tracks["b"].pose[2:], b.pose_landmarks[2:])
+    _, offsets = level_tracks({"a": a, "b": b}, "recording")
+    assert np.allclose(offsets["a"][0], (38 - 28) / 66 * offset_pose, atol=1e-9) and offsets["a"] is offsets["b"]
+    size = level_metrics({"a": (offset_pose, np.zeros(15))}, np.zeros((3, 3)), np.zeros((15, 3, 3)))
+    assert size["level_trans_mm"] == pytest.approx(np.linalg.norm(offset_pose[:3]) * 1000)
+    assert size["level_rot_deg"] == pytest.approx(np.degrees(np.linalg.norm(offset_pose[3:])))
 
 
 def _smooth_image(rng: np.random.Generator, width: int = 640, height: int = 480) -> np.ndarray:
@@ -403,7 +458,7 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
     from stages.landmarks.artifact import LandmarksArtifact
     from stages.track.artifact import TrackArtifact
     from stages.track.params import TrackParams
-    from stages.track.scoring import score_chunk
+    from stages.track.scoring import score_track
     from stages.track.solve import Tracker
 
     capture = tiny.artifact("capture")
@@ -418,7 +473,7 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
     full = TrackArtifact.load(tiny.artifact("track")).take(take)
     errors = {}
     for name, track in (("landmarks", landmarks_only), ("full", full.slice(frames))):
-        scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
+        scores = score_track(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31:", errors)
     assert errors["full"] < 0.9 * errors["landmarks"]
@@ -439,7 +494,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     from stages.track.artifact import TrackArtifact
     from stages.track.params import TrackParams
     from stages.track.photometric import model_samples
-    from stages.track.scoring import score_chunk
+    from stages.track.scoring import score_track
     from stages.track.solve import ImageTerm, Tracker
 
     capture = tiny.artifact("capture")
@@ -466,7 +521,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     both = TrackArtifact.load(tiny.artifact("track")).take(take).slice(frames)  # the stage's default, both
     for name, track in (("landmarks", tracker.track(*args)), ("neutral", tracker.track(*args, image)), ("views", views),
                         ("both", both)):
-        scores = score_chunk(gt, capture / "rig", take, frames, cameras, model, track)
+        scores = score_track(gt, capture / "rig", take, frames, cameras, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
     # measured 2.94 mm landmarks only, 2.04 for the cameras against each other, 1.48 against the neutral frame, 1.14 both

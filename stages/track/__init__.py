@@ -5,8 +5,9 @@ A fan-out over the frames of each take, like landmarks; each chunk registers its
 in any order. The objective is the paper's Eq. 4 (solve.py): landmarks, prior and E_img (photometric.py),
 by default (`image_reference: both`) multi-view photometric consistency plus each camera against itself at
 the take's neutral frame, which each chunk registers first; `views` or `neutral` keeps one of the two. run()
-joins the chunks per take (artifact.py, read by TrackArtifact), records the metrics, draws the report.
-With a synthetic recording's ground truth, each chunk also scores pose, mesh and weights (scoring.py).
+joins the chunks per take, takes the full solve's level from the landmark fits (level.py), writes the tracks
+(artifact.py, read by TrackArtifact), records the metrics, draws the report. With a synthetic recording's ground
+truth, run() scores pose, mesh and weights (scoring.py), before the level as well.
 """
 
 from __future__ import annotations
@@ -31,12 +32,10 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
     from pipeline.errors import UserError
     from stages.capture.session import Session
     from stages.facemodel.model import FaceModel
-    from stages.ground_truth import ground_truth
     from stages.landmarks.artifact import LandmarksArtifact
 
     from .params import TrackParams
     from .photometric import model_samples
-    from .scoring import score_chunk
     from .solve import ImageTerm, Tracker, triangulated_landmarks
 
     p = TrackParams.model_validate(ctx.params)
@@ -68,14 +67,7 @@ def run_chunk(ctx: StageContext, chunk: list[Item]) -> None:
                                                         image)
     track = tracker.track(lm.points[frames], lm.confidence[frames], lm.points3d[frames], image)
     ctx.metrics.update({"seconds": time.perf_counter() - started, "frames": len(frames)})
-    arrays = {"frames": frames}
-    gt = ground_truth(capture.path)
-    if gt is not None:
-        arrays.update(score_chunk(gt, _truth_rig(ctx), take, frames, cameras, model, track))
-    out = ctx.out_dir / take
-    out.mkdir(parents=True)
-    track.save(out / f"{frames[0]:06d}.npz")
-    np.savez_compressed(out / f"{frames[0]:06d}.truth.npz", **arrays)
+    track.save(ctx.out_dir / take / f"{frames[0]:06d}.npz")
 
 
 def _truth_rig(ctx: StageContext) -> Path:
@@ -93,21 +85,43 @@ def _grey_frame(capture: Path, take: str, camera: str, frame: int):
 
 
 def run(ctx: StageContext) -> None:
+    import numpy as np
+
+    from calibration.exports import read_cameras_json
     from stages.capture.session import Session
     from stages.facemodel.model import FaceModel
+    from stages.ground_truth import ground_truth
 
-    from .artifact import write_index
+    from .artifact import TakeTrack, write_index
+    from .level import level_metrics, level_tracks
     from .params import TrackParams
     from .report import write_report
-    from .scoring import join_chunks, stage_metrics, surface_share
+    from .scoring import join_chunks, score_track, stage_metrics, surface_share
 
     p = TrackParams.model_validate(ctx.params)
     session = Session.load(ctx.inputs["capture"].path)
+    cameras = read_cameras_json(ctx.inputs["calibrate"].file("cameras.json"), session.cameras)
     model = FaceModel.load(ctx.inputs["facemodel"].file("model.npz"))
-    takes = join_chunks(ctx.chunks)
-    for take, (track, _) in takes.items():
+    solved = join_chunks(ctx.chunks)
+    tracks, offsets = solved, {}
+    if p.objective == "full" and p.landmark_level != "none":
+        tracks, offsets = level_tracks(solved, p.landmark_level)
+    for take, track in tracks.items():
         track.save(ctx.out_dir / "takes" / f"{take}.npz")
-    write_index(ctx.out_dir, list(session.cameras), len(model.basis), {t: len(tr.pose) for t, (tr, _) in takes.items()})
+    write_index(ctx.out_dir, list(session.cameras), len(model.basis), {t: len(tr.pose) for t, tr in tracks.items()})
+    gt = ground_truth(ctx.inputs["capture"].path)
+
+    def scored(group: dict[str, TakeTrack]) -> dict[str, tuple[TakeTrack, dict]]:
+        return {take: (track, {} if gt is None else score_track(gt, _truth_rig(ctx), take, np.arange(len(track.pose)),
+                                                                   cameras, model, track)) for take, track in group.items()}
+
+    takes = scored(tracks)
     surface = surface_share(_truth_rig(ctx), model)
     ctx.metrics.update(stage_metrics(ctx.chunks, takes, surface))
-    write_report(ctx, session, model, takes, p, surface)
+    if offsets:
+        ctx.metrics.update(level_metrics(offsets, model.x0, model.basis))
+        if gt is not None:  # what the level bought: the figures of the full solve as it was
+            unleveled = stage_metrics(ctx.chunks, scored(solved), surface)
+            ctx.metrics.update({f"unleveled_{k}": unleveled[k] for k in ("vertex_rmse_mm", "blend_rmse", "rot_err_deg",
+                                                                          "trans_err_mm") if k in unleveled})
+    write_report(ctx, session, model, takes, p, surface, offsets)

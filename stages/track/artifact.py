@@ -1,7 +1,9 @@
 """The track artifact: one npz per take and its reader (texture, vae and exports read it through this).
 
     takes/<take>.npz   pose (T, 6) pose6 of the model in calibrate's world, b (T, K), rmse_px (T,),
-                       residual_px (T, C), iterations (T,), converged (T,), tracked (T,), interpolated (T,)
+                       residual_px (T, C), iterations (T,), converged (T,), tracked (T,), interpolated (T,),
+                       pose_landmarks (T, 6), b_landmarks (T, K): each frame's landmark fit, the full solve's start
+                       (NaN where not solved; the level of pose and b comes from them, stages/track/level.py)
     track.json         cameras (axis C), components K, takes
 """
 
@@ -26,6 +28,8 @@ class TakeTrack:
     converged: np.ndarray
     tracked: np.ndarray
     interpolated: np.ndarray
+    pose_landmarks: np.ndarray
+    b_landmarks: np.ndarray
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)

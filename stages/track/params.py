@@ -26,6 +26,11 @@ class TrackParams(BaseModel):
         "camera against itself at the take's neutral frame (the paper's reference from the neutral registration); "
         "both: the two terms summed (the closest weights; views alone runs about 1.6 times as fast in the bench, "
         "1.35 in the stage: docs/stages/track.md, session 25)")
+    landmark_level: Literal["recording", "take", "none"] = Field("recording", description=(
+        "the full objective's level from the landmarks: the mean offset of its pose and weights from each frame's "
+        "landmark fit, over the whole recording or per take, taken off every frame (none: the full solve as it is). "
+        "E_img's optimum is shifted by the same amount in every frame: on a 12-camera recording of three takes the "
+        "vertices 0.213 to 0.139 mm, the weights 0.206 to 0.171 (docs/stages/track.md, session 29)"))
     neutral_frame: int = Field(0, ge=0, description="E_img against the neutral frame: the take's frame that is neutral")
     b_refine_weight: float = Field(
         9.0, ge=0, description="E_img: its weight in a last solve of b alone, the pose held at the full solve's (0: "

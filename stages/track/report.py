@@ -13,8 +13,10 @@ from .params import TrackParams
 
 
 def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, tuple[TakeTrack, dict]],
-                 p: TrackParams, surface: np.ndarray | None = None) -> None:
-    """surface (K,): each component's share of motion on the face surface, for the per-component table."""
+                 p: TrackParams, surface: np.ndarray | None = None,
+                 offsets: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+    """surface (K,): each component's share of motion on the face surface, for the per-component table; offsets:
+    the level taken off each take (level.level_tracks), for its table."""
     import cv2
     import matplotlib
 
@@ -90,6 +92,14 @@ def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, 
                            "scored": "blend_rmse" if blend["seen"][k] else "hidden: blend_rmse_all only"
                            if blend["used"][k] else "not moved"} for k in range(len(blend["rms"]))],
                          title="each weight against the truth projected onto the basis (blend_rmse)")
+    if offsets:
+        ctx.report.table([{"take": take, "translation, mm": float(np.linalg.norm(pose6[:3]) * 1000),
+                           "x, y, z, mm": " ".join(f"{v * 1000:+.3f}" for v in pose6[:3]),
+                           "rotation, deg": float(np.degrees(np.linalg.norm(pose6[3:]))),
+                           "weights, spreads RMS": float(np.sqrt(np.mean((b / model.spread) ** 2)))}
+                          for take, (pose6, b) in offsets.items()],
+                         title=f"the level taken off the full solve ({p.landmark_level}): its mean against the "
+                               "landmark fits, in the model's frame")
     residual = np.concatenate([tr.residual_px for tr, _ in takes.values()])
     ctx.report.table([{"camera": cam, "landmark RMS px": float(np.sqrt(np.nanmean(residual[:, c] ** 2)))}
                       for c, cam in enumerate(session.cameras)], title="landmark residual per camera")

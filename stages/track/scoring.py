@@ -1,4 +1,4 @@
-"""The track stage's figures: per chunk against a synthetic recording's ground truth, and for the whole stage.
+"""The track stage's figures against a synthetic recording's ground truth, per take and for the whole stage.
 
 Ground truth lives in the studio's world, the tracked pose in calibrate's: both are compared in the
 true world after the rigid alignment of the calibrated camera centres to the true ones
@@ -37,8 +37,10 @@ def _face_rig(folder: Path):
     return load_face_rig(folder) if (folder / "landmarks.json").is_file() else None
 
 
-def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray, cameras: list[Camera],
+def score_track(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray, cameras: list[Camera],
                 model: FaceModel, track: TakeTrack) -> dict[str, np.ndarray]:
+    """A track of a take's frames against the truth: rot_err_deg, trans_err_mm, vertex_rmse_mm, basis_floor_mm (T,)
+    and b_true (T, K)."""
     from stages.capture.face_rig import PART_SKIN
 
     truth = gt.take(take)
@@ -57,15 +59,16 @@ def score_chunk(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray
     controls = gt.labels(take)["controls"]
     if face_rig is not None and len(face_rig.vertices) == len(model.x0) and set(controls) <= set(face_rig.targets):
         skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
-        for i, f in enumerate(frames):
-            local = face_rig.deformed(dict(zip(controls, truth["weights"][f])))
-            coefficients = model.project(local - model.x0)
+        targets = np.stack([face_rig.targets[name] for name in controls])  # once: FaceRig.deformed stacks per call
+        local = face_rig.vertices + np.tensordot(truth["weights"][frames], targets, axes=1)  # (T, N, 3)
+        for i in range(len(frames)):
+            coefficients = model.project(local[i] - model.x0)
             b_true[i] = coefficients
             best = deformed(model.x0, model.basis, coefficients)
-            floor[i] = np.sqrt(((best - local)[skin] ** 2).sum(1).mean()) * 1000
+            floor[i] = np.sqrt(((best - local[i])[skin] ** 2).sum(1).mean()) * 1000
             if track.tracked[i]:
                 mine = transform_points(T_track[i], deformed(model.x0, model.basis, track.b[i]))
-                true_world = transform_points(T_true[i], local)
+                true_world = transform_points(T_true[i], local[i])
                 vertex[i] = np.sqrt(((mine - true_world)[skin] ** 2).sum(1).mean()) * 1000
     return {"rot_err_deg": rot, "trans_err_mm": trans, "vertex_rmse_mm": vertex, "basis_floor_mm": floor, "b_true": b_true}
 
@@ -95,17 +98,12 @@ def component_errors(b: np.ndarray, truth: np.ndarray, surface: np.ndarray | Non
             "used": used, "seen": seen}
 
 
-def join_chunks(chunks: list[ChunkResult]) -> dict[str, tuple[TakeTrack, dict[str, np.ndarray]]]:
-    """Each take's chunks joined in frame order: its track and its ground-truth arrays."""
+def join_chunks(chunks: list[ChunkResult]) -> dict[str, TakeTrack]:
+    """Each take's chunks joined in frame order."""
     out = {}
     for take, group in chunks_by_group(chunks).items():
-        tracks, extras = [], []
-        for chunk in group:
-            folder, first = chunk.path / take, chunk.items[0].id.rsplit("/", 1)[1]
-            tracks.append(TakeTrack.load(folder / f"{first}.npz"))
-            with np.load(folder / f"{first}.truth.npz") as data:
-                extras.append({k: data[k] for k in data.files})
-        out[take] = (TakeTrack.concatenate(tracks), {k: np.concatenate([e[k] for e in extras]) for k in extras[0]})
+        tracks = [TakeTrack.load(chunk.path / take / f"{chunk.items[0].id.rsplit('/', 1)[1]}.npz") for chunk in group]
+        out[take] = TakeTrack.concatenate(tracks)
     return out
 
 

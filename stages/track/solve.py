@@ -293,7 +293,8 @@ class Tracker:
 
         T, C, K = len(points), len(self.cameras), len(self.spread)
         out = TakeTrack(np.full((T, 6), np.nan), np.full((T, K), np.nan), np.full(T, np.nan), np.full((T, C), np.nan),
-                        np.zeros(T, np.int16), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool))
+                        np.zeros(T, np.int16), np.zeros(T, bool), np.zeros(T, bool), np.zeros(T, bool),
+                        np.full((T, 6), np.nan), np.full((T, K), np.nan))
         cameras, x0, basis, spread, landmarks = self.cameras, self.x0, self.basis, self.spread, self.landmarks
         gamma, huber_px, iterations = self.gamma, self.huber_px, self.iterations
         pose, b = None, np.zeros(K)
@@ -307,6 +308,7 @@ class Tracker:
                                  huber_px, iterations, self.tolerance, rigid_only=True).pose6
             fit = fit_frame(cameras, x0, basis, spread, landmarks, points[t], confidence[t], pose, b, gamma, huber_px,
                             iterations, self.tolerance)
+            out.pose_landmarks[t], out.b_landmarks[t] = fit.pose6, fit.b
             if image is not None:
                 fit = refine_photometric(cameras, x0, basis, spread, image.faces, landmarks, points[t], confidence[t],
                                          fit, image.frame(cameras, t), gamma, huber_px, iterations, image.tolerance,
