@@ -141,10 +141,10 @@ def test_tiny_preset_track_end_to_end(tiny):
     assert m["tracked_frac"] == 1.0 and m["converged_frac"] > 0.95
     assert m["landmark_rmse_px"] < 2.5
     # the tiny preset's landmarks are coarse (12 training faces, six cameras in one ring: about 1.8 px); measured
-    # 0.53 deg, 1.27 mm, 1.59 mm with the default E_img, both at a blur of 0.5 px, b refined at weight 9, the level
-    # from the landmarks (0.60, 0.69, 1.32 as the full solve came: coarse landmarks give a coarse level; the issue's
-    # targets are for the demo, where the level brings the vertices closer); landmarks alone leave about 2.9 mm on
-    # speech01's frames 16-31 (below)
+    # 0.55 deg, 0.90 mm, 1.31 mm with the default E_img, both at a blur of 0.5 px, b refined at weight 9, halfway to the level of
+    # the landmarks (0.60, 0.69, 1.32 as the full solve came; all the way 0.53, 1.27, 1.59: coarse landmarks give a
+    # coarse level; the issue's targets are for the demo, where the level brings the vertices closer); landmarks
+    # alone leave about 2.9 mm on speech01's frames 16-31 (below)
     assert m["rot_err_deg"] < 1.0 and m["trans_err_mm"] < 1.5 and m["vertex_rmse_mm"] < 2.0
     assert m["unleveled_vertex_rmse_mm"] < 2.0 and m["level_shift_mm"] > 0  # the level was taken, and its figures kept
     # the procedural rig's tongue component moves nothing on the face surface: scored apart from blend_rmse
@@ -160,8 +160,9 @@ def test_tiny_preset_track_end_to_end(tiny):
     from stages.track.level import level_offset
 
     assert np.isfinite(take.pose_landmarks).all() and take.b_landmarks.shape == take.b.shape
-    left_pose, left_b = level_offset([art.take(name) for name in art.takes])
-    assert np.abs(left_pose).max() < 1e-6 and np.abs(left_b).max() < 1e-9  # a micrometre (second order), of a millimetre
+    left_pose, _ = level_offset([art.take(name) for name in art.takes])  # halfway: half the offset is left
+    taken_mm = m["level_trans_mm"] / 1000
+    assert np.linalg.norm(left_pose[:3]) == pytest.approx(taken_mm, rel=1e-3)  # the default share, 0.5
     assert np.abs(take.pose - take.pose_landmarks).max() > 1e-5  # E_img's motion kept: not the landmark fits
 
 
@@ -204,6 +205,9 @@ def test_the_level_takes_the_mean_offset_from_the_landmark_fits_off_every_solved
     b, _ = take(30, -offset_pose, -offset_b)  # a take whose offset is the opposite: per recording they cancel by weight
     tracks, offsets = level_tracks({"a": a, "b": b}, "take")
     assert np.allclose(offsets["b"][0], -offset_pose, atol=1e-12) and np.allclose(tracks["b"].pose[2:], b.pose_landmarks[2:])
+    half, offsets = level_tracks({"a": a, "b": b}, "take", 0.5)  # halfway between the two levels
+    assert np.allclose(offsets["a"][0], offset_pose / 2, atol=1e-12) and np.allclose(offsets["a"][1], offset_b / 2)
+    assert np.allclose(half["a"].b[2:], a.b_landmarks[2:] + motion_a[2:] + offset_b / 2, atol=1e-12)
     _, offsets = level_tracks({"a": a, "b": b}, "recording")
     assert np.allclose(offsets["a"][0], (38 - 28) / 66 * offset_pose, atol=1e-9) and offsets["a"] is offsets["b"]
     size = level_metrics({"a": (offset_pose, np.zeros(15))}, np.zeros((3, 3)), np.zeros((15, 3, 3)))

@@ -105,7 +105,7 @@ def run(ctx: StageContext) -> None:
     solved = join_chunks(ctx.chunks)
     tracks, offsets = solved, {}
     if p.objective == "full" and p.landmark_level != "none":
-        tracks, offsets = level_tracks(solved, p.landmark_level)
+        tracks, offsets = level_tracks(solved, p.landmark_level, p.landmark_level_share)
     for take, track in tracks.items():
         track.save(ctx.out_dir / "takes" / f"{take}.npz")
     write_index(ctx.out_dir, list(session.cameras), len(model.basis), {t: len(tr.pose) for t, tr in tracks.items()})

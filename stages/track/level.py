@@ -47,13 +47,15 @@ def apply_level(track: TakeTrack, offset: tuple[np.ndarray, np.ndarray]) -> Take
     return replace(track, pose=pose, b=b)
 
 
-def level_tracks(tracks: dict[str, TakeTrack], per: Literal["recording", "take"]
+def level_tracks(tracks: dict[str, TakeTrack], per: Literal["recording", "take"], share: float = 1.0
                  ) -> tuple[dict[str, TakeTrack], dict[str, tuple[np.ndarray, np.ndarray]]]:
-    """Each take's track levelled, and the offset taken off it: one offset over the whole recording, or one per take."""
+    """Each take's track levelled, and the offset taken off it: `share` of the mean offset (1: the landmarks' level,
+    0.5: halfway between theirs and the full solve's), one over the whole recording or one per take."""
     groups = [list(tracks)] if per == "recording" else [[take] for take in tracks]
     levelled, offsets = {}, {}
     for group in groups:
-        offset = level_offset([tracks[take] for take in group])
+        pose6, b = level_offset([tracks[take] for take in group])
+        offset = (share * pose6, share * b)  # the offsets are small: a share of the pose6 is that share of its motion
         for take in group:
             levelled[take], offsets[take] = apply_level(tracks[take], offset), offset
     return levelled, offsets

@@ -29,8 +29,11 @@ class TrackParams(BaseModel):
     landmark_level: Literal["recording", "take", "none"] = Field("recording", description=(
         "the full objective's level from the landmarks: the mean offset of its pose and weights from each frame's "
         "landmark fit, over the whole recording or per take, taken off every frame (none: the full solve as it is). "
-        "E_img's optimum is shifted by the same amount in every frame: on a 12-camera recording of three takes the "
-        "vertices 0.213 to 0.139 mm, the weights 0.206 to 0.171 (docs/stages/track.md, session 29)"))
+        "E_img's optimum is shifted by the same amount in every frame (docs/stages/track.md, session 29)"))
+    landmark_level_share: float = Field(0.5, ge=0, le=1, description=(
+        "the share of that offset taken off: 1 the landmarks' level, 0.5 halfway between theirs and the full solve's. "
+        "Both are shifted alike in every frame, by similar amounts on the demo; halfway, its vertices 0.194 to 0.184 mm, "
+        "rotation 0.064 to 0.049 deg, weights 0.172 to 0.169 (docs/stages/track.md, session 29)"))
     neutral_frame: int = Field(0, ge=0, description="E_img against the neutral frame: the take's frame that is neutral")
     b_refine_weight: float = Field(
         9.0, ge=0, description="E_img: its weight in a last solve of b alone, the pose held at the full solve's (0: "
