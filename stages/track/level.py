@@ -1,12 +1,12 @@
-"""The full objective's level taken from the landmarks: a complementary filter over a recording's frames.
+"""The full objective's level taken, in part, from the landmarks: a complementary filter over a recording's frames.
 
 E_img follows the face from frame to frame more closely than the landmarks do, but its optimum sits off the truth by
-a shift that is the same in every frame and every take (on the demo's studio 0.13 mm of the head's translation, in one
-direction in each take: what the images do that the term does not model, docs/stages/track.md, session 29). Each
-frame's landmark fit, the full solve's start, is noisier from frame to frame but carries no such shift. So the
-tracks keep the full solve's motion and take its level from the landmarks: the mean, over the frames, of the full
-solve's pose relative to the landmark fit's (in the model's frame) and of its weights minus the fit's is taken off
-every frame.
+a shift that is the same in every frame and every take (on the demo 0.17 of its 0.19 mm on the vertices: what the
+images do that the term does not model, docs/stages/track.md, session 29). Each frame's landmark fit, the full
+solve's start, is noisier from frame to frame and shifted its own way (the predictor's bias per camera and point).
+So the tracks keep the full solve's motion and move its level towards the landmarks': a share of the mean, over the
+frames, of the full solve's pose relative to the landmark fit's (in the model's frame) and of its weights minus the
+fit's is taken off every frame (half, by default: two estimates of the level, each shifted its own way).
 """
 
 from __future__ import annotations
