@@ -93,7 +93,7 @@ def run(ctx: StageContext) -> None:
     from stages.ground_truth import ground_truth
 
     from .artifact import TakeTrack, write_index
-    from .level import level_metrics, level_tracks
+    from .level import level_metrics, level_offset, level_tracks
     from .params import TrackParams
     from .report import write_report
     from .scoring import join_chunks, score_track, stage_metrics, surface_share
@@ -124,4 +124,5 @@ def run(ctx: StageContext) -> None:
             unleveled = stage_metrics(ctx.chunks, scored(solved), surface)
             ctx.metrics.update({f"unleveled_{k}": unleveled[k] for k in ("vertex_rmse_mm", "blend_rmse", "rot_err_deg",
                                                                           "trans_err_mm") if k in unleveled})
-    write_report(ctx, session, model, takes, p, surface, offsets)
+    own = {take: level_offset([track]) for take, track in solved.items()} if offsets else {}
+    write_report(ctx, session, model, takes, p, surface, offsets, own)

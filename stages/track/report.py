@@ -14,9 +14,11 @@ from .params import TrackParams
 
 def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, tuple[TakeTrack, dict]],
                  p: TrackParams, surface: np.ndarray | None = None,
-                 offsets: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
+                 offsets: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                 own_offsets: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> None:
     """surface (K,): each component's share of motion on the face surface, for the per-component table; offsets:
-    the level taken off each take (level.level_tracks), for its table."""
+    the level taken off each take (level.level_tracks), and own_offsets each take's own mean offset of the full solve
+    against its landmark fits, for their table."""
     import cv2
     import matplotlib
 
@@ -93,13 +95,20 @@ def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, 
                            if blend["used"][k] else "not moved"} for k in range(len(blend["rms"]))],
                          title="each weight against the truth projected onto the basis (blend_rmse)")
     if offsets:
-        ctx.report.table([{"take": take, "translation, mm": float(np.linalg.norm(pose6[:3]) * 1000),
-                           "x, y, z, mm": " ".join(f"{v * 1000:+.3f}" for v in pose6[:3]),
-                           "rotation, deg": float(np.degrees(np.linalg.norm(pose6[3:]))),
-                           "weights, spreads RMS": float(np.sqrt(np.mean((b / model.spread) ** 2)))}
-                          for take, (pose6, b) in offsets.items()],
-                         title=f"the level taken off the full solve ({p.landmark_level}): its mean against the "
-                               "landmark fits, in the model's frame")
+        def row(what: str, take: str, pose6: np.ndarray, b: np.ndarray) -> dict:
+            return {"take": take, "offset": what, "translation, mm": float(np.linalg.norm(pose6[:3]) * 1000),
+                    "x, y, z, mm": " ".join(f"{v * 1000:+.3f}" for v in pose6[:3]),
+                    "rotation, deg": float(np.degrees(np.linalg.norm(pose6[3:]))),
+                    "weights, spreads RMS": float(np.sqrt(np.mean((b / model.spread) ** 2)))}
+
+        rows = [row("the take's own", take, *offset) for take, offset in (own_offsets or {}).items()]
+        taken = f"taken off ({p.landmark_level_share:g} of the {p.landmark_level}'s mean)"
+        if p.landmark_level == "take":
+            rows += [row(taken, take, *offset) for take, offset in offsets.items()]
+        else:
+            rows.append(row(taken, "all", *next(iter(offsets.values()))))
+        ctx.report.table(rows, title="the full solve's mean offset from the landmark fits, in the model's frame (takes "
+                         "that agree are one shift of the studio's), and the level taken off")
     residual = np.concatenate([tr.residual_px for tr, _ in takes.values()])
     ctx.report.table([{"camera": cam, "landmark RMS px": float(np.sqrt(np.nanmean(residual[:, c] ** 2)))}
                       for c, cam in enumerate(session.cameras)], title="landmark residual per camera")
