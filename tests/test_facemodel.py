@@ -71,6 +71,7 @@ def test_ict_facekit_rig_through_the_stage(tiny_copy, tmp_path):
     np.testing.assert_array_equal(model.basis[:, model.weld], model.basis)  # and move with it
     # orthonormal over the geometric vertices, each once: a component projects onto itself
     np.testing.assert_allclose(model.project(model.basis[3]), np.eye(len(model.basis))[3], atol=1e-12)
+    np.testing.assert_allclose(model.project(model.basis[[3, 7]]), np.eye(len(model.basis))[[3, 7]], atol=1e-12)  # batched
     np.testing.assert_array_equal(model.landmarks, ict_landmarks(ict))  # originals keep their ids
 
 

@@ -462,7 +462,7 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
     from stages.landmarks.artifact import LandmarksArtifact
     from stages.track.artifact import TrackArtifact
     from stages.track.params import TrackParams
-    from stages.track.scoring import score_track
+    from stages.track.scoring import score_track, take_truth
     from stages.track.solve import Tracker
 
     capture = tiny.artifact("capture")
@@ -471,13 +471,13 @@ def test_image_term_lowers_the_vertex_error_of_landmarks_only(tiny):
     model = FaceModel.load(tiny.artifact("facemodel") / "model.npz")
     take, frames = "speech01", np.arange(16, 32)
     lm = LandmarksArtifact.load(tiny.artifact("landmarks")).take(take)
-    gt = ground_truth(capture)
+    truth = take_truth(ground_truth(capture), capture / "rig", take, frames, cameras, model)
     landmarks_only = Tracker.from_params(cameras, model, TrackParams()).track(lm.points[frames], lm.confidence[frames],
                                                                               lm.points3d[frames])
     full = TrackArtifact.load(tiny.artifact("track")).take(take)
     errors = {}
     for name, track in (("landmarks", landmarks_only), ("full", full.slice(frames))):
-        scores = score_track(gt, capture / "rig", take, frames, cameras, model, track)
+        scores = score_track(truth, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31:", errors)
     assert errors["full"] < 0.9 * errors["landmarks"]
@@ -498,7 +498,7 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     from stages.track.artifact import TrackArtifact
     from stages.track.params import TrackParams
     from stages.track.photometric import model_samples
-    from stages.track.scoring import score_track
+    from stages.track.scoring import score_track, take_truth
     from stages.track.solve import ImageTerm, Tracker
 
     capture = tiny.artifact("capture")
@@ -519,13 +519,13 @@ def test_image_term_against_the_neutral_frame_lowers_the_vertex_error_of_landmar
     views_per_sample = (image.neutral.seen > 0).sum(axis=0)
     assert (views_per_sample != 1).all() and views_per_sample.max() >= 3  # a reference needs two views at the frame
     args = (lm.points[frames], lm.confidence[frames], lm.points3d[frames])
-    gt = ground_truth(capture)
+    truth = take_truth(ground_truth(capture), capture / "rig", take, frames, cameras, model)
     errors = {}
     views = tracker.track(*args, replace(image, neutral=None))  # the cameras against each other alone
     both = TrackArtifact.load(tiny.artifact("track")).take(take).slice(frames)  # the stage's default, both
     for name, track in (("landmarks", tracker.track(*args)), ("neutral", tracker.track(*args, image)), ("views", views),
                         ("both", both)):
-        scores = score_track(gt, capture / "rig", take, frames, cameras, model, track)
+        scores = score_track(truth, model, track)
         errors[name] = float(np.sqrt(np.mean(scores["vertex_rmse_mm"] ** 2)))
     print("tiny vertex_rmse_mm, frames 16-31, against the neutral frame:", errors)
     # measured 2.94 mm landmarks only, 2.04 for the cameras against each other, 1.48 against the neutral frame, 1.14 both

@@ -48,9 +48,10 @@ class FaceModel:
         return self.singular_values[:len(self.basis)] / np.sqrt(len(self.target_names))
 
     def project(self, delta: np.ndarray) -> np.ndarray:
-        """(K,) the weights of the basis' orthogonal projection of a deformation delta (N, 3) from x0."""
+        """(..., K) the weights of the basis' orthogonal projection of deformations delta (..., N, 3) from x0."""
         kept = geometric_vertices(self.weld)
-        return self.basis[:, kept].reshape(len(self.basis), -1) @ delta[kept].ravel()
+        flat = delta[..., kept, :].reshape(*delta.shape[:-2], -1)
+        return flat @ self.basis[:, kept].reshape(len(self.basis), -1).T
 
     def save(self, path: Path) -> None:
         np.savez(path, x0=self.x0, basis=self.basis, singular_values=self.singular_values, faces=self.faces,

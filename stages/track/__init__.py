@@ -96,7 +96,7 @@ def run(ctx: StageContext) -> None:
     from .level import level_metrics, level_offset, level_tracks
     from .params import TrackParams
     from .report import write_report
-    from .scoring import join_chunks, score_track, stage_metrics, surface_share
+    from .scoring import join_chunks, score_track, stage_metrics, surface_share, take_truth
 
     p = TrackParams.model_validate(ctx.params)
     session = Session.load(ctx.inputs["capture"].path)
@@ -110,10 +110,12 @@ def run(ctx: StageContext) -> None:
         track.save(ctx.out_dir / "takes" / f"{take}.npz")
     write_index(ctx.out_dir, list(session.cameras), len(model.basis), {t: len(tr.pose) for t, tr in tracks.items()})
     gt = ground_truth(ctx.inputs["capture"].path)
+    truths = {} if gt is None else {take: take_truth(gt, _truth_rig(ctx), take, np.arange(len(track.pose)), cameras,
+                                                     model) for take, track in solved.items()}
 
     def scored(group: dict[str, TakeTrack]) -> dict[str, tuple[TakeTrack, dict]]:
-        return {take: (track, {} if gt is None else score_track(gt, _truth_rig(ctx), take, np.arange(len(track.pose)),
-                                                                   cameras, model, track)) for take, track in group.items()}
+        return {take: (track, score_track(truths[take], model, track) if truths else {})
+                for take, track in group.items()}
 
     takes = scored(tracks)
     surface = surface_share(_truth_rig(ctx), model)

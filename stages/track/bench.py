@@ -46,7 +46,7 @@ def track_benchmarks() -> list[Result]:
     from . import _grey_frame
     from .params import TrackParams
     from .photometric import model_samples
-    from .scoring import score_track
+    from .scoring import score_track, take_truth
     from .solve import ImageTerm, Tracker
 
     preset = os.environ.get("FACESTUDIO_BENCH_PRESET", "demo")
@@ -105,7 +105,8 @@ def track_benchmarks() -> list[Result]:
                     else:  # what E_img moved: the weights against landmarks alone's, in spreads
                         details["b_change_spreads"] = float(np.sqrt(np.nanmean(((track.b - landmarks_b) / spread) ** 2)))
                     if truth is not None and count <= len(all_cameras):
-                        scores = score_track(truth, folder["capture"] / "rig", take, frames, cameras, model, track)
+                        scores = score_track(take_truth(truth, folder["capture"] / "rig", take, frames, cameras, model),
+                                             model, track)
                         details.update({k: float(np.sqrt(np.nanmean(scores[k] ** 2)))
                                         for k in ("vertex_rmse_mm", "rot_err_deg", "trans_err_mm")})
                     default = objective in ("landmarks", "full")  # the targets

@@ -9,13 +9,14 @@ avoid (the true deformation minus its projection onto B), the best any tracker c
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from calibration.camera import Camera
-from calibration.poses import T_from_pose6, transform_points
+from calibration.poses import T_from_pose6
 from calibration.rig import world_alignment
 from pipeline.context import ChunkResult, chunks_by_group
 from stages.facemodel.model import FaceModel
@@ -37,23 +38,28 @@ def _face_rig(folder: Path):
     return load_face_rig(folder) if (folder / "landmarks.json").is_file() else None
 
 
-def score_track(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray, cameras: list[Camera],
-                model: FaceModel, track: TakeTrack) -> dict[str, np.ndarray]:
-    """A track of a take's frames against the truth: rot_err_deg, trans_err_mm, vertex_rmse_mm, basis_floor_mm (T,)
-    and b_true (T, K)."""
+@dataclass(frozen=True)
+class TakeTruth:
+    """A take's frames as the truth has them, built once (take_truth) to score any number of tracks of them."""
+
+    T_gt_cal: np.ndarray  # (4, 4): calibrate's world into the true one (the camera centres' alignment)
+    T_true: np.ndarray  # (T, 4, 4): the head's true pose in the true world
+    surface: np.ndarray | None  # (T, S, 3): the true mesh's skin in the true world; None without a rig of the model's
+    skin: np.ndarray | None  # (N,) bool: the model's vertices scored (the face rig's skin)
+    b_true: np.ndarray  # (T, K): the true deformation projected onto the basis (NaN without the rig)
+    basis_floor_mm: np.ndarray  # (T,): what of the true deformation the basis cannot hold, RMS over the skin
+
+
+def take_truth(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray, cameras: list[Camera],
+               model: FaceModel) -> TakeTruth:
+    """The truth of a take's frames for score_track: pose, the posed true mesh over the skin, b_true, the floor."""
     from stages.capture.face_rig import PART_SKIN
 
     truth = gt.take(take)
     face_rig = _face_rig(rig_folder)
-    T_gt_cal = world_alignment(cameras, gt.cameras)
-    T_track = T_gt_cal @ T_from_pose6(np.nan_to_num(track.pose))  # (T, 4, 4) in the true world
     T_true = T_from_pose6(truth["pose"][frames])
-    dR = np.einsum("tji,tjk->tik", T_true[:, :3, :3], T_track[:, :3, :3])
-    rot = np.where(track.tracked, _angle_deg(dR), np.nan)
-    trans = np.where(track.tracked, np.linalg.norm(T_track[:, :3, 3] - T_true[:, :3, 3], axis=1) * 1000, np.nan)
-    vertex = np.full(len(frames), np.nan)
-    floor = np.full(len(frames), np.nan)
-    b_true = np.full((len(frames), len(model.basis)), np.nan)
+    surface, skin = None, None
+    b_true, floor = np.full((len(frames), len(model.basis)), np.nan), np.full(len(frames), np.nan)
     # the truth's weights are the performance's controls, by name (a face rig read from disk lists its targets
     # in file order); a supplied rig driven through blends of its own targets gets pose errors only
     controls = gt.labels(take)["controls"]
@@ -61,16 +67,31 @@ def score_track(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray
         skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
         targets = np.stack([face_rig.targets[name] for name in controls])  # once: FaceRig.deformed stacks per call
         local = face_rig.vertices + np.tensordot(truth["weights"][frames], targets, axes=1)  # (T, N, 3)
-        for i in range(len(frames)):
-            coefficients = model.project(local[i] - model.x0)
-            b_true[i] = coefficients
-            best = deformed(model.x0, model.basis, coefficients)
-            floor[i] = np.sqrt(((best - local[i])[skin] ** 2).sum(1).mean()) * 1000
-            if track.tracked[i]:
-                mine = transform_points(T_track[i], deformed(model.x0, model.basis, track.b[i]))
-                true_world = transform_points(T_true[i], local[i])
-                vertex[i] = np.sqrt(((mine - true_world)[skin] ** 2).sum(1).mean()) * 1000
-    return {"rot_err_deg": rot, "trans_err_mm": trans, "vertex_rmse_mm": vertex, "basis_floor_mm": floor, "b_true": b_true}
+        b_true = model.project(local - model.x0)
+        floor = np.sqrt(((deformed(model.x0, model.basis, b_true) - local)[:, skin] ** 2).sum(axis=2).mean(axis=1)) * 1000
+        surface = _posed(T_true, local[:, skin])
+    return TakeTruth(world_alignment(cameras, gt.cameras), T_true, surface, skin, b_true, floor)
+
+
+def _posed(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Each frame's points (T, S, 3) mapped by its transform (T, 4, 4)."""
+    return points @ T[:, :3, :3].transpose(0, 2, 1) + T[:, None, :3, 3]
+
+
+def score_track(truth: TakeTruth, model: FaceModel, track: TakeTrack) -> dict[str, np.ndarray]:
+    """A track of a take's frames against their truth: rot_err_deg, trans_err_mm, vertex_rmse_mm, basis_floor_mm (T,)
+    and b_true (T, K); NaN on untracked frames."""
+    T_track = truth.T_gt_cal @ T_from_pose6(np.nan_to_num(track.pose))  # (T, 4, 4) in the true world
+    dR = np.einsum("tji,tjk->tik", truth.T_true[:, :3, :3], T_track[:, :3, :3])
+    rot = np.where(track.tracked, _angle_deg(dR), np.nan)
+    trans = np.where(track.tracked, np.linalg.norm(T_track[:, :3, 3] - truth.T_true[:, :3, 3], axis=1) * 1000, np.nan)
+    vertex = np.full(len(track.pose), np.nan)
+    if truth.surface is not None:
+        on = track.tracked
+        mine = _posed(T_track[on], deformed(model.x0, model.basis, track.b[on], truth.skin))
+        vertex[on] = np.sqrt(((mine - truth.surface[on]) ** 2).sum(axis=2).mean(axis=1)) * 1000
+    return {"rot_err_deg": rot, "trans_err_mm": trans, "vertex_rmse_mm": vertex, "basis_floor_mm": truth.basis_floor_mm,
+            "b_true": truth.b_true}
 
 
 def surface_share(rig_folder: Path, model: FaceModel) -> np.ndarray | None:
