@@ -150,6 +150,9 @@ def test_tiny_preset_track_end_to_end(tiny):
     # the procedural rig's tongue component moves nothing on the face surface: scored apart from blend_rmse
     assert m["blend_components_hidden"] == 1 and m["blend_components"] + 1 <= 15
     assert m["basis_floor_mm"] < 0.1  # the procedural rig's 16 targets are nearly spanned by 15 components
+    # the weights' floor: what an exact observer of the skin misses where the skin does not show the basis (the
+    # tongue's direction, which carries some of components 0, 7 and 8): measured 0.051 on the demo, 0.056 here
+    assert 0 < m["blend_floor"] < 0.5 * m["blend_rmse"]
     art = TrackArtifact.load(tiny.artifact("track"))
     session = json.loads((tiny.artifact("capture") / "session.json").read_text())
     assert art.takes == session["takes"] and art.components == 15
@@ -607,6 +610,39 @@ def test_blend_rmse_scores_the_components_the_cameras_see():
     assert np.all(np.abs(blend["bias"][:3]) < 0.1)
     everything = component_errors(b, truth, None)
     assert everything["seen"].tolist() == [True, True, True, False]
+
+
+def test_the_surface_observer_keeps_what_the_skin_shows_and_takes_the_prior_where_it_shows_nothing():
+    """surface_observer (blend_floor): with every vertex on the skin it returns the basis' projection; with a
+    direction of the basis that moves only the inside (as the tongue's does), it matches the deformation over the skin
+    exactly, errs only along that direction, and there takes the least prior: the limit of the tracker's objective
+    (landmark-like data on the skin with the prior sum (b_j / s_j)^2) as the data's noise goes to zero."""
+    from stages.facemodel.model import FaceModel
+    from stages.track.scoring import surface_observer
+
+    rng = np.random.default_rng(3)
+    n, inside = 40, 10
+    raw = rng.normal(size=(3, n, 3))
+    raw[2, : n - inside] = -raw[1, : n - inside]  # components 1 and 2 move the skin in opposite ways
+    q = np.linalg.qr(raw.reshape(3, -1).T)[0].T  # orthonormal over every vertex: the skin still misses one direction
+    model = FaceModel(x0=rng.normal(size=(n, 3)), basis=q.reshape(3, n, 3), singular_values=np.array([3.0, 2.0, 1.0]),
+                      faces=np.zeros((0, 3), int), uvs=np.zeros((n, 2)), landmarks=np.zeros(68, int),
+                      roi=(0.0, 0.0, 1.0, 1.0), target_names=["a"], weld=np.arange(n))
+    b_true = rng.normal(size=(5, 3))
+    delta = np.tensordot(b_true, model.basis, axes=1)
+    np.testing.assert_allclose(surface_observer(model, np.ones(n, bool), delta), b_true, atol=1e-12)
+    skin = np.arange(n) < n - inside
+    b = surface_observer(model, skin, delta)
+    np.testing.assert_allclose(np.tensordot(b, model.basis, axes=1)[:, skin], delta[:, skin], atol=1e-12)
+    hidden = np.linalg.svd(model.basis[:, skin].reshape(3, -1).T)[2][-1]
+    error = b - b_true
+    np.testing.assert_allclose(error - np.outer(error @ hidden, hidden), 0, atol=1e-12)  # along the hidden direction
+    assert np.abs(error @ hidden).min() > 1e-3  # and the prior's choice there is not the truth's
+    sigma = 1e-6  # the tracker's objective with data this exact: its least-squares solution
+    design = np.vstack([model.basis[:, skin].reshape(3, -1).T / sigma, np.diag(1 / model.spread)])
+    for frame in range(len(b_true)):
+        data = np.concatenate([delta[frame, skin].ravel() / sigma, np.zeros(3)])
+        np.testing.assert_allclose(b[frame], np.linalg.lstsq(design, data, rcond=None)[0], atol=1e-8)
 
 
 def test_photometric_planes_over_the_seen_samples_give_the_whole_images_residuals():

@@ -85,15 +85,19 @@ def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, 
     extras = [e for _, e in takes.values()]
     if "b_true" in extras[0] and np.isfinite(extras[0]["b_true"]).any():
         tracked = np.concatenate([tr.tracked for tr, _ in takes.values()])
-        blend = component_errors(np.concatenate([tr.b for tr, _ in takes.values()])[tracked],
-                                 np.concatenate([e["b_true"] for e in extras])[tracked], surface)
+        b_true = np.concatenate([e["b_true"] for e in extras])[tracked]
+        blend = component_errors(np.concatenate([tr.b for tr, _ in takes.values()])[tracked], b_true, surface)
+        floor = component_errors(np.concatenate([e["b_surface"] for e in extras])[tracked], b_true, surface)
         ctx.report.table([{"component": k, "spread over the recording": float(blend["spread"][k]),
                            "on the face surface": "" if surface is None else float(surface[k]),
                            "rms error, spreads": float(blend["rms"][k]) if blend["used"][k] else "",
                            "bias, spreads": float(blend["bias"][k]) if blend["used"][k] else "",
+                           "floor, spreads": float(floor["rms"][k]) if blend["used"][k] else "",
                            "scored": "blend_rmse" if blend["seen"][k] else "hidden: blend_rmse_all only"
                            if blend["used"][k] else "not moved"} for k in range(len(blend["rms"]))],
-                         title="each weight against the truth projected onto the basis (blend_rmse)")
+                         title="each weight against the truth projected onto the basis (blend_rmse); the floor: an "
+                               "exact observer of the skin's, with the tracker's prior where the skin does not show "
+                               "the basis (blend_floor)")
     if offsets:
         def row(what: str, take: str, pose6: np.ndarray, b: np.ndarray) -> dict:
             return {"take": take, "offset": what, "translation, mm": float(np.linalg.norm(pose6[:3]) * 1000),

@@ -22,8 +22,11 @@ from pipeline.context import ChunkResult, chunks_by_group
 from stages.facemodel.model import FaceModel
 from stages.facemodel.posing import deformed
 from stages.ground_truth import GroundTruth
+from stages.mesh_geometry import geometric_vertices
 
 from .artifact import TakeTrack
+
+HIDDEN_BELOW = 0.1  # a direction of the basis with less norm than this over the skin (1 over the mesh) is not shown
 
 
 def _angle_deg(R: np.ndarray) -> np.ndarray:
@@ -47,6 +50,7 @@ class TakeTruth:
     surface: np.ndarray | None  # (T, S, 3): the true mesh's skin in the true world; None without a rig of the model's
     skin: np.ndarray | None  # (N,) bool: the model's vertices scored (the face rig's skin)
     b_true: np.ndarray  # (T, K): the true deformation projected onto the basis (NaN without the rig)
+    b_surface: np.ndarray  # (T, K): the weights an exact observer of the skin reaches (surface_observer)
     basis_floor_mm: np.ndarray  # (T,): what of the true deformation the basis cannot hold, RMS over the skin
 
 
@@ -60,6 +64,7 @@ def take_truth(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray,
     T_true = T_from_pose6(truth["pose"][frames])
     surface, skin = None, None
     b_true, floor = np.full((len(frames), len(model.basis)), np.nan), np.full(len(frames), np.nan)
+    b_surface = b_true
     # the truth's weights are the performance's controls, by name (a face rig read from disk lists its targets
     # in file order); a supplied rig driven through blends of its own targets gets pose errors only
     controls = gt.labels(take)["controls"]
@@ -67,10 +72,30 @@ def take_truth(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray,
         skin = face_rig.parts == PART_SKIN if face_rig.parts is not None else np.ones(len(model.x0), bool)
         targets = np.stack([face_rig.targets[name] for name in controls])  # once: FaceRig.deformed stacks per call
         local = face_rig.vertices + np.tensordot(truth["weights"][frames], targets, axes=1)  # (T, N, 3)
-        b_true = model.project(local - model.x0)
+        b_true, b_surface = model.project(local - model.x0), surface_observer(model, skin, local - model.x0)
         floor = np.sqrt(((deformed(model.x0, model.basis, b_true) - local)[:, skin] ** 2).sum(axis=2).mean(axis=1)) * 1000
         surface = _posed(T_true, local[:, skin])
-    return TakeTruth(world_alignment(cameras, gt.cameras), T_true, surface, skin, b_true, floor)
+    return TakeTruth(world_alignment(cameras, gt.cameras), T_true, surface, skin, b_true, b_surface, floor)
+
+
+def surface_observer(model: FaceModel, skin: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """(T, K): the weights of an exact observer of the face surface, for deformations delta (T, N, 3) from x0: their
+    least squares over the skin's vertices alone and, along the basis' directions that the skin does not show (whose
+    norm over it is under HIDDEN_BELOW, of 1 over the whole mesh), the choice of the tracker's prior, the least sum of
+    (b_j / s_j)^2. Against b_true it is the error that no tracker of the surface with that prior avoids (blend_floor), as
+    basis_floor is the vertices': on the procedural head the tongue's direction, which carries some of components 0, 7
+    and 8 (docs/stages/track.md, session 30)."""
+    shown_vertices = np.zeros(len(model.x0), bool)
+    shown_vertices[geometric_vertices(model.weld)] = True
+    shown_vertices &= skin
+    U, S, Vt = np.linalg.svd(model.basis[:, shown_vertices].reshape(len(model.basis), -1).T, full_matrices=False)
+    shown = S >= HIDDEN_BELOW
+    b = (delta[:, shown_vertices].reshape(len(delta), -1) @ U[:, shown] / S[shown]) @ Vt[shown]
+    hidden = Vt[~shown]  # (H, K)
+    if len(hidden):  # b + t hidden with the least prior: (hidden W hidden^T) t = -hidden W b, W = diag(1 / s^2)
+        weighted = hidden / model.spread**2
+        b = b + np.linalg.solve(weighted @ hidden.T, -weighted @ b.T).T @ hidden
+    return b
 
 
 def _posed(T: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -79,8 +104,8 @@ def _posed(T: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def score_track(truth: TakeTruth, model: FaceModel, track: TakeTrack) -> dict[str, np.ndarray]:
-    """A track of a take's frames against their truth: rot_err_deg, trans_err_mm, vertex_rmse_mm, basis_floor_mm (T,)
-    and b_true (T, K); NaN on untracked frames."""
+    """A track of a take's frames against their truth: rot_err_deg, trans_err_mm, vertex_rmse_mm, basis_floor_mm (T,),
+    b_true and b_surface (T, K); NaN on untracked frames."""
     T_track = truth.T_gt_cal @ T_from_pose6(np.nan_to_num(track.pose))  # (T, 4, 4) in the true world
     dR = np.einsum("tji,tjk->tik", truth.T_true[:, :3, :3], T_track[:, :3, :3])
     rot = np.where(track.tracked, _angle_deg(dR), np.nan)
@@ -91,7 +116,7 @@ def score_track(truth: TakeTruth, model: FaceModel, track: TakeTrack) -> dict[st
         mine = _posed(T_track[on], deformed(model.x0, model.basis, track.b[on], truth.skin))
         vertex[on] = np.sqrt(((mine - truth.surface[on]) ** 2).sum(axis=2).mean(axis=1)) * 1000
     return {"rot_err_deg": rot, "trans_err_mm": trans, "vertex_rmse_mm": vertex, "basis_floor_mm": truth.basis_floor_mm,
-            "b_true": truth.b_true}
+            "b_true": truth.b_true, "b_surface": truth.b_surface}
 
 
 def surface_share(rig_folder: Path, model: FaceModel) -> np.ndarray | None:
@@ -148,9 +173,11 @@ def stage_metrics(chunks: list[ChunkResult], takes: dict[str, tuple[TakeTrack, d
         if np.isfinite(joined["vertex_rmse_mm"]).any():
             blend = component_errors(np.concatenate([t.b for t in tracks])[tracked], joined["b_true"][tracked], surface)
             used, seen = blend["used"], blend["seen"]
+            floor = component_errors(joined["b_surface"][tracked], joined["b_true"][tracked], surface)
             metrics.update({"vertex_rmse_mm": float(np.sqrt(np.nanmean(joined["vertex_rmse_mm"] ** 2))),
                             "basis_floor_mm": float(np.sqrt(np.nanmean(joined["basis_floor_mm"] ** 2))),
                             "blend_rmse": float(np.sqrt(np.mean(blend["rms"][seen] ** 2))),
+                            "blend_floor": float(np.sqrt(np.mean(floor["rms"][seen] ** 2))),
                             "blend_rmse_all": float(np.sqrt(np.mean(blend["rms"][used] ** 2))),
                             "blend_components": int(seen.sum()), "blend_components_hidden": int((used & ~seen).sum())})
     return metrics
