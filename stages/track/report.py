@@ -95,9 +95,9 @@ def write_report(ctx: StageContext, session, model: FaceModel, takes: dict[str, 
                            "floor, spreads": float(floor["rms"][k]) if blend["used"][k] else "",
                            "scored": "blend_rmse" if blend["seen"][k] else "hidden: blend_rmse_all only"
                            if blend["used"][k] else "not moved"} for k in range(len(blend["rms"]))],
-                         title="each weight against the truth projected onto the basis (blend_rmse); the floor: an "
-                               "exact observer of the skin's, with the tracker's prior where the skin does not show "
-                               "the basis (blend_floor)")
+                         title="each weight against the truth projected onto the basis (blend_rmse); the floor: what "
+                               "an exact observer of the skin misses, with the tracker's prior where the skin does not "
+                               "show the basis (blend_floor)")
     if offsets:
         def row(what: str, take: str, pose6: np.ndarray, b: np.ndarray) -> dict:
             return {"take": take, "offset": what, "translation, mm": float(np.linalg.norm(pose6[:3]) * 1000),
