@@ -47,7 +47,7 @@ class TakeTruth:
 
     T_gt_cal: np.ndarray  # (4, 4): calibrate's world into the true one (the camera centres' alignment)
     T_true: np.ndarray  # (T, 4, 4): the head's true pose in the true world
-    surface: np.ndarray | None  # (T, S, 3): the true mesh's skin in the true world; None without a rig of the model's
+    skin_world: np.ndarray | None  # (T, S, 3): the true mesh's skin in the true world; None without a rig of the model's
     skin: np.ndarray | None  # (N,) bool: the model's vertices scored (the face rig's skin)
     b_true: np.ndarray  # (T, K): the true deformation projected onto the basis (NaN without the rig)
     b_surface: np.ndarray  # (T, K): the weights an exact observer of the skin reaches (surface_observer)
@@ -62,7 +62,7 @@ def take_truth(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray,
     truth = gt.take(take)
     face_rig = _face_rig(rig_folder)
     T_true = T_from_pose6(truth["pose"][frames])
-    surface, skin = None, None
+    skin_world, skin = None, None
     b_true, floor = np.full((len(frames), len(model.basis)), np.nan), np.full(len(frames), np.nan)
     b_surface = b_true
     # the truth's weights are the performance's controls, by name (a face rig read from disk lists its targets
@@ -74,8 +74,8 @@ def take_truth(gt: GroundTruth, rig_folder: Path, take: str, frames: np.ndarray,
         local = face_rig.vertices + np.tensordot(truth["weights"][frames], targets, axes=1)  # (T, N, 3)
         b_true, b_surface = model.project(local - model.x0), surface_observer(model, skin, local - model.x0)
         floor = np.sqrt(((deformed(model.x0, model.basis, b_true) - local)[:, skin] ** 2).sum(axis=2).mean(axis=1)) * 1000
-        surface = _posed(T_true, local[:, skin])
-    return TakeTruth(world_alignment(cameras, gt.cameras), T_true, surface, skin, b_true, b_surface, floor)
+        skin_world = _posed(T_true, local[:, skin])
+    return TakeTruth(world_alignment(cameras, gt.cameras), T_true, skin_world, skin, b_true, b_surface, floor)
 
 
 def surface_observer(model: FaceModel, skin: np.ndarray, delta: np.ndarray) -> np.ndarray:
@@ -111,10 +111,10 @@ def score_track(truth: TakeTruth, model: FaceModel, track: TakeTrack) -> dict[st
     rot = np.where(track.tracked, _angle_deg(dR), np.nan)
     trans = np.where(track.tracked, np.linalg.norm(T_track[:, :3, 3] - truth.T_true[:, :3, 3], axis=1) * 1000, np.nan)
     vertex = np.full(len(track.pose), np.nan)
-    if truth.surface is not None:
+    if truth.skin_world is not None:
         on = track.tracked
         mine = _posed(T_track[on], deformed(model.x0, model.basis, track.b[on], truth.skin))
-        vertex[on] = np.sqrt(((mine - truth.surface[on]) ** 2).sum(axis=2).mean(axis=1)) * 1000
+        vertex[on] = np.sqrt(((mine - truth.skin_world[on]) ** 2).sum(axis=2).mean(axis=1)) * 1000
     return {"rot_err_deg": rot, "trans_err_mm": trans, "vertex_rmse_mm": vertex, "basis_floor_mm": truth.basis_floor_mm,
             "b_true": truth.b_true, "b_surface": truth.b_surface}
 
