@@ -110,15 +110,16 @@ def run(ctx: StageContext) -> None:
         track.save(ctx.out_dir / "takes" / f"{take}.npz")
     write_index(ctx.out_dir, list(session.cameras), len(model.basis), {t: len(tr.pose) for t, tr in tracks.items()})
     gt = ground_truth(ctx.inputs["capture"].path)
-    truths = {} if gt is None else {take: take_truth(gt, _truth_rig(ctx), take, np.arange(len(track.pose)), cameras,
-                                                     model) for take, track in solved.items()}
+    rig = _truth_rig(ctx)
+    truths = {} if gt is None else {take: take_truth(gt, rig, take, np.arange(len(track.pose)), cameras, model)
+                                    for take, track in solved.items()}
 
     def scored(group: dict[str, TakeTrack]) -> dict[str, tuple[TakeTrack, dict]]:
         return {take: (track, score_track(truths[take], model, track) if truths else {})
                 for take, track in group.items()}
 
     takes = scored(tracks)
-    surface = surface_share(_truth_rig(ctx), model)
+    surface = surface_share(rig, model)
     ctx.metrics.update(stage_metrics(ctx.chunks, takes, surface))
     if offsets:
         ctx.metrics.update(level_metrics(offsets, model.x0, model.basis))
